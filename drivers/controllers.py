@@ -1,0 +1,77 @@
+"""Pressure/volume controllers (cell, back pressure with its burette, pore-air) over Modbus.
+
+A controller is a ``ModbusDevice`` whose register map has the points ``pressure`` (a pressure),
+``target`` (a pressure, writable), ``volume`` (a volume) and optionally ``status`` (bits named by
+the map's ``status_flags``). For the back-pressure controller the volume is the burette: water
+into the specimen is negative, water out (drainage) positive, as the controller reports it.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+from drivers import units
+from drivers.errors import DeviceStateError
+from drivers.modbus import ModbusDevice
+
+__all__ = ["PressureController", "ControllerReading", "ModbusPressureController"]
+
+
+@dataclass(frozen=True)
+class ControllerReading:
+    pressure_kPa: float
+    volume_mm3: float
+    target_kPa: float
+    status: tuple[str, ...]  # the status flags that are set, e.g. ("at_target",)
+
+
+class PressureController(Protocol):
+    """What the service may ask of a pressure/volume controller."""
+
+    def read(self) -> ControllerReading: ...
+    def set_pressure(self, kPa: float) -> None: ...
+
+
+_REQUIRED = {"pressure": "pressure", "target": "pressure", "volume": "volume"}
+
+
+class ModbusPressureController:
+    def __init__(self, device: ModbusDevice) -> None:
+        m = device.map
+        for name, quantity in _REQUIRED.items():
+            try:
+                p = m.point(name)
+                units.check_unit(p.unit, quantity)
+            except (KeyError, ValueError) as exc:
+                raise ValueError(f"{device.name}: map {m.name!r} cannot serve a pressure "
+                                 f"controller: {exc}") from None
+        if not m.point("target").writable:
+            raise ValueError(f"{device.name}: map {m.name!r}: point 'target' must be writable")
+        self.device = device
+        self._has_status = any(p.name == "status" for p in m.points)
+        self._names = ("pressure", "volume", "target") + (("status",) if self._has_status else ())
+
+    @property
+    def name(self) -> str:
+        return self.device.name
+
+    def read(self) -> ControllerReading:
+        v = self.device.read(*self._names)
+        return ControllerReading(pressure_kPa=float(v["pressure"]), volume_mm3=float(v["volume"]),
+                                 target_kPa=float(v["target"]),
+                                 status=self._flags(int(v["status"])) if self._has_status else ())
+
+    def set_pressure(self, kPa: float) -> None:
+        """Write the target, then read it back (a device may clamp or ignore a write)."""
+        self.device.write("target", kPa)
+        back = float(self.device.read_one("target"))
+        p = self.device.map.point("target")
+        # half a count for integer registers, float32 rounding otherwise
+        tolerance = (abs(units.to_base(p.scale, p.unit)) / 2 + 1e-9 if p.type != "float32"
+                     else 1e-6 * max(1.0, abs(kPa)))
+        if abs(back - kPa) > tolerance:
+            raise DeviceStateError(self.device.name, self.device.port,
+                                   f"target set to {kPa} kPa but reads back {back} kPa")
+
+    def _flags(self, word: int) -> tuple[str, ...]:
+        return tuple(n for i, n in enumerate(self.device.map.status_flags) if word >> i & 1)

@@ -1,0 +1,44 @@
+"""The ``photosoil`` command line. Each subcommand lives in its own module and registers here."""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# module path → it must define add_parser(subparsers) and set args.func
+SUBCOMMANDS = (
+    "photosoil_lab.cmd_demo",
+    "photosoil_lab.cmd_devices",
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="photosoil", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    for name in SUBCOMMANDS:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as exc:
+            if exc.name == name:
+                continue  # subcommand not built yet
+            raise
+        module.add_parser(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    from photosoil_lab.config import ConfigError
+
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except ConfigError as exc:
+        print(f"photosoil: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("photosoil: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Photogrammetry and geometry: pure functions on arrays, no device or network I/O."""

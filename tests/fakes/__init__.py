@@ -1,0 +1,1 @@
+"""The simulated triaxial world and the simulated devices that live in it."""

@@ -1,0 +1,113 @@
+"""Fault injection for the simulated devices, and the unpluggable virtual serial port.
+
+A test arms a fault on a fake's ``faults`` plan; the fake consumes it on the next request(s)::
+
+    frame_sim.faults.arm("garble", count=2)        # the next two replies are garbled
+    modbus_sim.faults.arm("exception", code=6)     # next request: exception response 6
+    modbus_sim.faults.arm("no_reply", count=-1)    # silent until faults.clear()
+
+Kinds (each fake's docstring says which it honours):
+    delay (seconds=)   the reply is sent late
+    no_reply           the request is received and not answered
+    garble             the reply's bytes are corrupted (the line terminator kept, so a
+                       serial driver sees a wrong reply rather than silence)
+    exception (code=)  Modbus exception response
+    busy               camera: "I/O in progress" on capture
+    hang (seconds=)    camera: the next capture call blocks
+
+Dropped connections and restarts are methods of each fake (``unplug``/``plug``,
+``drop_connections``, ``restart``), because they act on the transport rather than on one reply.
+"""
+from __future__ import annotations
+
+import os
+import threading
+import tty
+from pathlib import Path
+from typing import Any
+
+KINDS = ("delay", "no_reply", "garble", "exception", "busy", "hang")
+
+
+class FaultPlan:
+    """Thread-safe counters of armed faults. ``count=-1`` keeps a fault armed until cleared."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._armed: dict[str, tuple[int, dict[str, Any]]] = {}
+        self.fired: dict[str, int] = {}   # how many times each kind took effect
+
+    def arm(self, kind: str, count: int = 1, **params: Any) -> None:
+        if kind not in KINDS:
+            raise ValueError(f"unknown fault {kind!r}: expected one of {KINDS}")
+        if count == 0 or count < -1:
+            raise ValueError(f"fault count {count}: expected a positive number, or -1 for always")
+        with self._lock:
+            self._armed[kind] = (count, params)
+
+    def take(self, kind: str) -> dict[str, Any] | None:
+        """Consume one occurrence of ``kind``: its parameters, or None when it is not armed."""
+        with self._lock:
+            if kind not in self._armed:
+                return None
+            count, params = self._armed[kind]
+            if count == 1:
+                del self._armed[kind]
+            elif count > 1:
+                self._armed[kind] = (count - 1, params)
+            self.fired[kind] = self.fired.get(kind, 0) + 1
+            return params
+
+    def clear(self, kind: str | None = None) -> None:
+        with self._lock:
+            if kind is None:
+                self._armed.clear()
+            else:
+                self._armed.pop(kind, None)
+
+
+def garble(data: bytes, keep_suffix: bytes = b"") -> bytes:
+    """Line noise: every byte of ``data`` (but a trailing ``keep_suffix``) flipped to junk."""
+    body = data[:len(data) - len(keep_suffix)] if keep_suffix and data.endswith(keep_suffix) else data
+    noise = bytes((b ^ 0xA5) | 0x80 for b in body) or b"\xff"
+    return noise + (keep_suffix if body is not data else b"")
+
+
+class VirtualSerialPort:
+    """A pty reached through a stable symlink, as a USB adapter through /dev/serial/by-id/.
+
+    The driver opens ``path`` with pyserial exactly as it would open the real adapter; the fake
+    reads and writes ``master_fd``. ``unplug`` removes the link and closes the pty (the driver's
+    open port then fails with an I/O error); ``plug`` makes a fresh pty at the same path. The
+    fake keeps its own slave fd open so the master does not see a hang-up between driver opens.
+    """
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = str(path)
+        self.master_fd: int | None = None
+        self._slave_fd: int | None = None
+        self.plug()
+
+    @property
+    def plugged(self) -> bool:
+        return self.master_fd is not None
+
+    def plug(self) -> None:
+        if self.plugged:
+            return
+        master, slave = os.openpty()
+        tty.setraw(slave)
+        tmp = self.path + ".new"
+        if os.path.lexists(tmp):
+            os.unlink(tmp)
+        os.symlink(os.ttyname(slave), tmp)
+        os.replace(tmp, self.path)
+        self.master_fd, self._slave_fd = master, slave
+
+    def unplug(self) -> None:
+        if os.path.lexists(self.path):
+            os.unlink(self.path)
+        for fd in (self.master_fd, self._slave_fd):
+            if fd is not None:
+                os.close(fd)
+        self.master_fd = self._slave_fd = None

@@ -1,0 +1,302 @@
+"""The register-map client, the controllers, the valve and the stage against real pymodbus
+servers: TCP on 127.0.0.1 and RTU through a pty."""
+from __future__ import annotations
+
+import time
+from dataclasses import replace
+
+import pytest
+from pymodbus.client import ModbusTcpClient
+
+from drivers.controllers import ModbusPressureController
+from drivers.errors import (DeviceConnectionError, DeviceRejected, DeviceStateError, DeviceTimeout)
+from drivers.modbus import (MAPS_DIR, ModbusDevice, ModbusLink, ModbusLinkSettings, RegisterMap,
+                            RegisterPoint, decode_registers, encode_registers)
+from drivers.stage import ModbusRotaryStage
+from drivers.valve import ModbusValve
+from photosoil_lab.config import load_config
+from tests.fakes.clock import SimClock
+from tests.fakes.modbus_sim import ModbusSim, SimUnit
+from tests.fakes.world import default_world
+
+pytestmark = pytest.mark.timeout(30)
+
+
+def load_map(name: str) -> RegisterMap:
+    return load_config(MAPS_DIR / f"{name}.toml", RegisterMap)
+
+
+FLOAT_MAP = load_map("pressure-float32-abcd")
+INT_MAP = load_map("pressure-int32-scaled")
+RELAY_MAP = load_map("relay-module-coils")
+STAGE_MAP = load_map("rotary-stage-int32")
+
+
+def sim_units() -> list[SimUnit]:
+    return [SimUnit(1, FLOAT_MAP, "controller", channel="cell"),
+            SimUnit(2, INT_MAP, "controller", channel="back"),
+            SimUnit(3, FLOAT_MAP, "controller", channel="air"),
+            SimUnit(4, RELAY_MAP, "valve", coil="relay2"),
+            SimUnit(5, STAGE_MAP, "stage")]
+
+
+def link_to(sim: ModbusSim, **kw) -> ModbusLink:
+    kw = {"timeout_s": 0.25, "retries": 1, **kw}
+    if sim.transport == "tcp":
+        return ModbusLink(ModbusLinkSettings("tcp", host="127.0.0.1", tcp_port=sim.tcp_port, **kw))
+    return ModbusLink(ModbusLinkSettings("rtu", serial_port=sim.path, **kw))
+
+
+class Rig:
+    def __init__(self, world, sim, link):
+        self.world, self.sim, self.link = world, sim, link
+        self.cell = ModbusPressureController(ModbusDevice(link, FLOAT_MAP, 1, "cell"))
+        self.back = ModbusPressureController(ModbusDevice(link, INT_MAP, 2, "back"))
+        self.air = ModbusPressureController(ModbusDevice(link, FLOAT_MAP, 3, "air"))
+        self.valve = ModbusValve(ModbusDevice(link, RELAY_MAP, 4, "drain valve"), "relay2")
+        self.stage = ModbusRotaryStage(ModbusDevice(link, STAGE_MAP, 5, "stage"))
+
+
+@pytest.fixture(params=["tcp", "rtu"])
+def rig(request):
+    world = default_world(clock=SimClock(speed=None))
+    sim = ModbusSim(world, sim_units(), transport=request.param)
+    link = link_to(sim)
+    yield Rig(world, sim, link)
+    link.close()
+    sim.close()
+
+
+# --- encoding, against values worked out by hand ----------------------------------------------
+def test_register_encodings_by_hand():
+    assert encode_registers(100.0, "float32") == [0x42C8, 0x0000]                 # ABCD
+    assert encode_registers(100.0, "float32", word_order="little") == [0x0000, 0x42C8]  # CDAB
+    assert encode_registers(100.0, "float32", byte_order="little") == [0xC842, 0x0000]  # BADC
+    assert encode_registers(-2, "int32") == [0xFFFF, 0xFFFE]
+    assert encode_registers(70000, "int32", word_order="little") == [0x1170, 0x0001]
+    assert decode_registers([0x1170, 0x0001], "int32", word_order="little") == 70000
+    assert decode_registers([0xFFFF], "int16") == -1
+    assert decode_registers([0xFFFF], "uint16") == 65535
+
+
+def test_the_simulated_devices_put_the_bytes_where_the_maps_say(rig):
+    """Raw registers read with a plain pymodbus client, compared with hand-worked values."""
+    rig.world.set_pressure_target("cell", 100.0)
+    rig.world.set_pressure_target("back", 7000.0)
+    if rig.sim.transport != "tcp":
+        pytest.skip("checked once, over TCP")
+    client = ModbusTcpClient("127.0.0.1", port=rig.sim.tcp_port, timeout=1)
+    assert client.connect()
+    try:
+        # float32 ABCD, manual address 1 → wire address 0
+        assert client.read_holding_registers(0, count=2, device_id=1).registers == [0x42C8, 0]
+        # int32 CDAB in 0.1 kPa counts at address 102: 70000 counts
+        assert client.read_holding_registers(102, count=2, device_id=2).registers == [0x1170, 1]
+    finally:
+        client.close()
+
+
+def test_map_mistakes_are_caught_when_loading():
+    p = RegisterPoint("pressure", "holding", 0, "float32", "kPa")
+    with pytest.raises(ValueError, match="overlap"):
+        RegisterMap("m", (p, replace(p, name="target", address=1)))
+    with pytest.raises(ValueError, match="does not fit table"):
+        RegisterPoint("valve", "holding", 0, "bool")
+    with pytest.raises(ValueError, match="unknown unit"):
+        RegisterPoint("pressure", "input", 0, "float32", "kpa")
+    with pytest.raises(ValueError, match="only holding registers and coils"):
+        RegisterPoint("pressure", "input", 0, "float32", "kPa", writable=True)
+    with pytest.raises(ValueError, match="cannot serve a pressure controller"):
+        ModbusPressureController(ModbusDevice(None, RELAY_MAP, 1, "cell"))
+
+
+# --- behaviour through the drivers --------------------------------------------------------------
+def test_controllers_set_and_read_pressure_and_volume(rig):
+    w = rig.world
+    rig.cell.set_pressure(100.0)
+    rig.back.set_pressure(40.0)
+    rig.air.set_pressure(60.0)
+    assert w.pressure_target_kPa("cell") == pytest.approx(100.0)
+    assert w.pressure_target_kPa("back") == pytest.approx(40.0)
+    w.clock.advance(5)
+    cell = rig.cell.read()
+    assert cell.pressure_kPa == pytest.approx(w.pressure_kPa("cell"), rel=1e-6)
+    assert cell.status == ("ramping",)
+    w.clock.advance(60)
+    cell, back, air = rig.cell.read(), rig.back.read(), rig.air.read()
+    assert (cell.pressure_kPa, back.pressure_kPa, air.pressure_kPa) == pytest.approx((100, 40, 60))
+    assert cell.status == back.status == ("at_target",)
+    assert cell.target_kPa == pytest.approx(100.0)
+    # float32 carries ~7 significant digits of the cell controller's volume; int32 counts 1 mm³
+    assert cell.volume_mm3 == pytest.approx(w.controller_volume_mm3("cell"), rel=1e-7)
+    assert back.volume_mm3 == pytest.approx(w.controller_volume_mm3("back"), abs=0.5)
+
+
+def test_a_target_the_device_cannot_hold_is_caught_on_read_back(rig):
+    with pytest.raises(ValueError, match="does not fit a int32"):
+        rig.back.set_pressure(3e8)
+    rig.back.set_pressure(40.04)   # rounds to 400 counts: within half a count
+    assert rig.world.pressure_target_kPa("back") == pytest.approx(40.0)
+
+
+def test_the_valve_is_a_coil_read_back_after_every_write(rig):
+    w = rig.world
+    assert rig.valve.state() is True and w.valve_open()
+    rig.valve.close()
+    assert w.valve_open() is False and rig.valve.state() is False
+    rig.valve.open()
+    assert w.valve_open() is True
+
+
+def test_shutting_the_valve_stops_the_burette(rig):
+    w = rig.world
+    rig.cell.set_pressure(100.0)
+    w.clock.advance(30)
+    w.set_platen_rate(1.0)
+    v0 = rig.back.read().volume_mm3
+    w.clock.advance(60)
+    v1 = rig.back.read().volume_mm3
+    assert abs(v1 - v0) > 100      # drained shearing moves water through the burette
+    rig.valve.close()
+    w.clock.advance(60)
+    assert rig.back.read().volume_mm3 == pytest.approx(v1, abs=0.5)
+
+
+def test_the_stage_moves_and_waits_in_position():
+    world = default_world(clock=SimClock(speed=20))   # the stage turns in (fast) real time
+    with ModbusSim(world, sim_units(), transport="tcp") as sim:
+        link = link_to(sim)
+        stage = Rig(world, sim, link).stage
+        assert stage.goto(90.0, timeout_s=5) == pytest.approx(90.0, abs=0.05)
+        assert world.stage_angle_deg() == pytest.approx(90.0)
+        stage.move_to(0.0)
+        with pytest.raises(DeviceTimeout, match="not in position after 0.01 s"):
+            stage.wait_in_position(timeout_s=0.01)
+        assert stage.wait_in_position(timeout_s=5) == pytest.approx(0.0, abs=0.05)
+        link.close()
+
+
+# --- faults ---------------------------------------------------------------------------------
+def test_an_exception_response_names_the_code_and_shows_the_bytes(rig):
+    rig.sim.faults.arm("exception", code=2)
+    with pytest.raises(DeviceRejected) as info:
+        rig.cell.read()
+    msg = str(info.value)
+    assert "cell on modbus" in msg and "unit 1" in msg
+    assert "exception response 2 (illegal data address)" in msg
+    assert bytes([0x83, 0x02]) in info.value.received   # FC03 | 0x80, code 2
+    rig.cell.read()   # the next request is served
+
+
+def test_silence_is_a_timeout_and_one_lost_reply_is_retried(rig):
+    rig.sim.faults.arm("no_reply", count=1)
+    rig.cell.read()
+    assert rig.sim.faults.fired["no_reply"] == 1
+    rig.sim.faults.arm("no_reply", count=-1)
+    t0 = time.monotonic()
+    with pytest.raises(DeviceTimeout, match=r"no valid reply .* within 0.25 s \(2 attempts\)"):
+        rig.cell.read()
+    assert time.monotonic() - t0 < 3
+    rig.sim.faults.clear()
+    rig.cell.read()
+
+
+def test_garbled_replies_time_out_showing_what_came(rig):
+    rig.sim.faults.arm("garble", count=-1)
+    with pytest.raises(DeviceTimeout) as info:
+        rig.back.read()
+    assert info.value.received           # the junk is in the error
+    assert repr(info.value.received)[:20] in str(info.value)
+    rig.sim.faults.clear()
+    rig.back.read()
+
+
+def test_slow_and_late_replies(rig):
+    rig.sim.faults.arm("delay", seconds=0.1)
+    rig.cell.read()                       # slower than usual, within the timeout
+    rig.world.set_pressure_target("cell", 55.0)
+    rig.sim.faults.arm("delay", seconds=0.4)
+    try:
+        rig.cell.read()                   # the retry may or may not get through
+    except DeviceTimeout:
+        pass
+    time.sleep(0.5)
+    assert rig.cell.read().target_kPa == pytest.approx(55.0)   # no stale reply taken as this one
+
+
+def test_dropped_tcp_connections_are_reopened_at_once():
+    world = default_world(clock=SimClock(speed=None))
+    with ModbusSim(world, sim_units(), transport="tcp") as sim:
+        link = link_to(sim)
+        rig = Rig(world, sim, link)
+        rig.cell.read()
+        sim.drop_connections()
+        time.sleep(0.1)
+        rig.cell.read()
+        link.close()
+
+
+def test_a_pulled_rtu_cable_is_a_connection_error_until_replugged():
+    world = default_world(clock=SimClock(speed=None))
+    with ModbusSim(world, sim_units(), transport="rtu") as sim:
+        link = link_to(sim)
+        rig = Rig(world, sim, link)
+        rig.cell.read()
+        sim.drop_connections()
+        with pytest.raises((DeviceConnectionError, DeviceTimeout)) as info:
+            rig.cell.read()
+        assert sim.path in str(info.value)
+        sim.plug()
+        _eventually(rig.cell.read)
+        link.close()
+
+
+@pytest.mark.parametrize("transport", ["tcp", "rtu"])
+def test_a_server_restart_is_survived(transport):
+    world = default_world(clock=SimClock(speed=None))
+    with ModbusSim(world, sim_units(), transport=transport) as sim:
+        link = link_to(sim)
+        rig = Rig(world, sim, link)
+        rig.valve.close()
+        sim.stop()
+        with pytest.raises((DeviceConnectionError, DeviceTimeout)):
+            rig.cell.read()
+        sim.start()
+        assert _eventually(rig.valve.state) is False
+        link.close()
+
+
+def test_nothing_listening_is_a_connection_error_with_back_off():
+    link = ModbusLink(ModbusLinkSettings("tcp", host="127.0.0.1", tcp_port=_closed_port(),
+                                         timeout_s=0.25))
+    cell = ModbusPressureController(ModbusDevice(link, FLOAT_MAP, 1, "cell"))
+    with pytest.raises(DeviceConnectionError, match="cannot connect"):
+        cell.read()
+    with pytest.raises(DeviceConnectionError, match="next attempt in"):
+        cell.read()
+
+
+def test_a_relay_that_does_not_switch_is_reported(rig):
+    rig.sim.units[4].stuck = True   # welded contact: the write is acknowledged, nothing changes
+    with pytest.raises(DeviceStateError, match=r"commanded closed \(coil relay2 = 0\) but the coil reads back 1"):
+        rig.valve.close()
+    assert rig.world.valve_open()
+
+
+def _eventually(fn, within_s: float = 5.0):
+    deadline = time.monotonic() + within_s
+    while True:
+        try:
+            return fn()
+        except (DeviceConnectionError, DeviceTimeout):
+            assert time.monotonic() < deadline, f"no recovery within {within_s} s"
+            time.sleep(0.05)
+
+
+def _closed_port() -> int:
+    import socket
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
