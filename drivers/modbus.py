@@ -13,6 +13,7 @@ are two registers, high word first (``word_order = "big"``, "ABCD") unless the m
 """
 from __future__ import annotations
 
+import os
 import struct
 import threading
 from dataclasses import dataclass
@@ -133,6 +134,7 @@ def encode_registers(value: float, type_: str, word_order: str = "big",
 @dataclass(frozen=True)
 class ModbusLinkSettings:
     transport: Literal["tcp", "rtu"]
+    name: str = "modbus"           # how the rig file refers to this link
     host: str = ""                 # tcp
     tcp_port: int = 502            # tcp
     serial_port: str = ""          # rtu: the serial device path
@@ -209,10 +211,10 @@ class ModbusLink:
 
     # --- engine ------------------------------------------------------------------------------
     def _execute(self, device: str, unit_id: int, what: str, call: Callable):
-        where = f"{what} (unit {unit_id})"
+        port = f"{self.port} unit {unit_id}"
         with self._lock:
             for attempt in (1, 2):  # a broken link is reopened once at once; then back-off
-                client = self._connected(device)
+                client = self._connected(device, port)
                 self._rx = b""
                 try:
                     rr = call(client)
@@ -221,28 +223,26 @@ class ModbusLink:
                     if attempt == 1:
                         continue
                     self._backoff.failed()
-                    raise DeviceConnectionError(device, self.port,
-                                                f"link broke during {where} ({exc})", self._rx) from exc
+                    raise DeviceConnectionError(device, port, f"link broke during {what} ({exc})",
+                                                self._rx) from exc
                 except ModbusIOException as exc:
                     s = self.settings
-                    raise DeviceTimeout(device, self.port,
-                                        f"no valid reply to {where} within {s.timeout_s} s "
-                                        f"({s.retries + 1} attempts)", self._rx) from exc
+                    raise DeviceTimeout(device, port, f"no valid reply to {what} within "
+                                        f"{s.timeout_s} s ({s.retries + 1} attempts)", self._rx) from exc
                 except ModbusException as exc:
-                    raise DeviceReplyError(device, self.port, f"{where}: {exc}", self._rx) from exc
+                    raise DeviceReplyError(device, port, f"{what}: {exc}", self._rx) from exc
                 if rr.isError():
                     code = getattr(rr, "exception_code", 0)
-                    raise DeviceRejected(device, self.port,
-                                         f"exception response {code} "
-                                         f"({EXCEPTION_NAMES.get(code, 'unknown')}) to {where}",
+                    raise DeviceRejected(device, port, f"exception response {code} "
+                                         f"({EXCEPTION_NAMES.get(code, 'unknown')}) to {what}",
                                          self._rx)
                 return rr
 
-    def _connected(self, device: str) -> ModbusTcpClient | ModbusSerialClient:
+    def _connected(self, device: str, port: str) -> ModbusTcpClient | ModbusSerialClient:
         if self._client is not None:
             return self._client
         if not self._backoff.ready():
-            raise DeviceConnectionError(device, self.port,
+            raise DeviceConnectionError(device, port,
                                         f"not connected; next attempt in {self._backoff.wait_s():.2f} s")
         s = self.settings
         common = dict(timeout=s.timeout_s, retries=s.retries, trace_packet=self._trace)
@@ -254,8 +254,11 @@ class ModbusLink:
         if not client.connect():
             client.close()
             self._backoff.failed()
-            raise DeviceConnectionError(device, self.port, "cannot connect "
-                                        f"(next attempt in {self._backoff.wait_s():.2f} s)")
+            # pymodbus logs the reason and returns False; name the commonest one ourselves
+            missing = s.transport == "rtu" and not os.path.exists(s.serial_port)
+            raise DeviceConnectionError(device, port, "cannot connect"
+                                        + (": no such serial port" if missing else "")
+                                        + f" (next attempt in {self._backoff.wait_s():.2f} s)")
         self._backoff.succeeded()
         self._client = client
         return client

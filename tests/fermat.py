@@ -562,6 +562,9 @@ def _distort(xy, K, dist, want_jac=False):
     return uv, Jt
 
 
+END_PIXELS = 3  # window-end pixels averaged for the dark and light levels
+
+
 def _edge_positions(img, a, b, inside, half_w, end_margin_px, across=None):
     """Sub-pixel points on the dark/light edge from a to b (pixels).
 
@@ -607,8 +610,9 @@ def _edge_positions(img, a, b, inside, half_w, end_margin_px, across=None):
         if side is None:
             side = 1.0 if np.median(prof[:, -1] - prof[:, 0]) < 0 else -1.0
         dark_low = side < 0  # dark side at the low-index end of the window
-        dark_end = prof[:, 0] if dark_low else prof[:, -1]
-        light_end = prof[:, -1] if dark_low else prof[:, 0]
+        k = END_PIXELS
+        dark_end = (prof[:, :k] if dark_low else prof[:, -k:]).mean(1)
+        light_end = (prof[:, -k:] if dark_low else prof[:, :k]).mean(1)
         st = pos0[:, 0]
         D = np.polyval(np.polyfit(st, dark_end, 1), st) if len(st) > 3 else np.median(dark_end)
         Lv = np.polyval(np.polyfit(st, light_end, 1), st) if len(st) > 3 else np.median(light_end)

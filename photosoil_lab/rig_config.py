@@ -1,0 +1,200 @@
+"""The ``[devices]`` section of a rig file, typed, and the drivers it opens.
+
+The section names the hardware and how to reach it; the device descriptions themselves are
+data shipped with the drivers (``drivers/profiles``, ``drivers/maps``) or files next to the rig
+file. A profile or map is named by its file stem (``"tinius-olsen-ascii"``) or given as a path
+relative to the rig file. Other sections of the rig file belong to other modules and are not
+read here. See ``config/rig.toml`` for a commented example.
+"""
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Literal
+
+from drivers.camera import TetheredCamera, open_camera
+from drivers.controllers import ModbusPressureController
+from drivers.loadframe import PROFILES_DIR, FrameProfile, SerialLoadFrame
+from drivers.modbus import MAPS_DIR, ModbusDevice, ModbusLink, ModbusLinkSettings, RegisterMap
+from drivers.stage import ModbusRotaryStage
+from drivers.valve import ModbusValve
+from photosoil_lab.config import ConfigError, config_from_dict, load_config
+
+__all__ = ["DevicesConfig", "FrameConfig", "ControllerConfig", "ValveConfig", "StageConfig",
+           "CameraConfig", "load_devices", "open_devices", "Devices"]
+
+
+@dataclass(frozen=True)
+class FrameConfig:
+    port: str                          # e.g. "/dev/serial/by-id/usb-FTDI_...-if00-port0"
+    profile: str = "tinius-olsen-ascii"
+    name: str = "frame"
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    channel: Literal["cell", "back", "air"]   # back = pore water, with the burette volume
+    link: str
+    unit_id: int
+    map: str = "pressure-float32-abcd"
+
+
+@dataclass(frozen=True)
+class ValveConfig:
+    link: str
+    unit_id: int
+    coil: str = "relay1"
+    map: str = "relay-module-coils"
+    open_when_energised: bool = True
+    name: str = "drain valve"
+
+
+@dataclass(frozen=True)
+class StageConfig:
+    link: str
+    unit_id: int
+    map: str = "rotary-stage-int32"
+    tolerance_deg: float = 0.05
+    name: str = "stage"
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    name: str
+    port: str = ""                     # gphoto2 port, e.g. "usb:001,005" (changes on replug)
+    serial: str = ""                   # or the body's serial number (stable)
+    call_timeout_s: float = 10.0
+    busy_retries: int = 2
+
+
+@dataclass(frozen=True)
+class DevicesConfig:
+    frame: FrameConfig | None = None
+    links: tuple[ModbusLinkSettings, ...] = ()
+    controllers: tuple[ControllerConfig, ...] = ()
+    valve: ValveConfig | None = None
+    stage: StageConfig | None = None
+    cameras: tuple[CameraConfig, ...] = ()
+    base_dir: str = field(default=".", compare=False)   # where relative map/profile paths start
+
+    def __post_init__(self) -> None:
+        names = [link.name for link in self.links]
+        if len(set(names)) != len(names):
+            raise ValueError(f"links: names repeated in {names}")
+        channels = [c.channel for c in self.controllers]
+        if len(set(channels)) != len(channels):
+            raise ValueError(f"controllers: channels repeated in {channels}")
+        used: dict[tuple[str, int], str] = {}
+        for what, dev in self._modbus_devices():
+            if dev.link not in names:
+                raise ValueError(f"{what}: link {dev.link!r} is not one of the links "
+                                 f"({', '.join(names) or 'none defined'})")
+            key = (dev.link, dev.unit_id)
+            if key in used:
+                raise ValueError(f"{what} and {used[key]} share unit id {dev.unit_id} on link {dev.link!r}")
+            used[key] = what
+
+    def _modbus_devices(self):
+        for i, c in enumerate(self.controllers):
+            yield f"controllers[{i}] ({c.channel})", c
+        if self.valve:
+            yield "valve", self.valve
+        if self.stage:
+            yield "stage", self.stage
+
+    def link(self, name: str) -> ModbusLinkSettings:
+        return next(link for link in self.links if link.name == name)
+
+
+def load_devices(path: str | Path) -> DevicesConfig:
+    """The ``[devices]`` section of the rig file at ``path``."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read the file ({exc.strerror or exc})") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
+    if "devices" not in data:
+        raise ConfigError(f"{path}: no [devices] section")
+    section = {"devices": {**data["devices"], "base_dir": str(path.parent)}}
+    return config_from_dict(section, _RigDevices, source=str(path)).devices
+
+
+@dataclass(frozen=True)
+class _RigDevices:
+    devices: DevicesConfig
+
+
+def resolve(name: str, shipped: Path, base_dir: str, what: str) -> Path:
+    """A shipped description by stem, or a file relative to the rig file."""
+    candidate = Path(base_dir) / name
+    if candidate.suffix == ".toml" and candidate.exists():
+        return candidate
+    stem = shipped / f"{name}.toml"
+    if stem.exists():
+        return stem
+    have = ", ".join(sorted(p.stem for p in shipped.glob("*.toml")))
+    raise ConfigError(f"{what} {name!r}: not a shipped one ({have}) nor a .toml file under {base_dir}")
+
+
+def frame_profile(cfg: DevicesConfig) -> FrameProfile:
+    assert cfg.frame is not None
+    return load_config(resolve(cfg.frame.profile, PROFILES_DIR, cfg.base_dir, "frame profile"),
+                       FrameProfile)
+
+
+def register_map(cfg: DevicesConfig, name: str) -> RegisterMap:
+    return load_config(resolve(name, MAPS_DIR, cfg.base_dir, "register map"), RegisterMap)
+
+
+@dataclass
+class Devices:
+    """The rig's drivers, as the service uses them. Cameras are opened lazily by ``camera``."""
+
+    frame: SerialLoadFrame | None
+    controllers: dict[str, ModbusPressureController]
+    valve: ModbusValve | None
+    stage: ModbusRotaryStage | None
+    links: dict[str, ModbusLink]
+    camera_configs: tuple[CameraConfig, ...]
+    camera_factory: Callable[[CameraConfig], TetheredCamera]
+    cameras: dict[str, TetheredCamera] = field(default_factory=dict)
+
+    def camera(self, name: str) -> TetheredCamera:
+        if name not in self.cameras:
+            cfg = next(c for c in self.camera_configs if c.name == name)
+            self.cameras[name] = self.camera_factory(cfg)
+        return self.cameras[name]
+
+    def close(self) -> None:
+        for cam in self.cameras.values():
+            cam.close()
+        if self.frame is not None:
+            self.frame.close()
+        for link in self.links.values():
+            link.close()
+
+
+def gphoto2_camera(cfg: CameraConfig) -> TetheredCamera:
+    return open_camera(port=cfg.port or None, serial=cfg.serial or None, name=cfg.name,
+                       call_timeout_s=cfg.call_timeout_s, busy_retries=cfg.busy_retries)
+
+
+def open_devices(cfg: DevicesConfig,
+                 camera_factory: Callable[[CameraConfig], TetheredCamera] = gphoto2_camera) -> Devices:
+    """Build every configured driver (nothing is opened until first used)."""
+    links = {s.name: ModbusLink(s) for s in cfg.links}
+
+    def device(dev, name: str) -> ModbusDevice:
+        return ModbusDevice(links[dev.link], register_map(cfg, dev.map), dev.unit_id, name)
+
+    frame = (SerialLoadFrame(cfg.frame.port, frame_profile(cfg), cfg.frame.name)
+             if cfg.frame else None)
+    controllers = {c.channel: ModbusPressureController(device(c, c.channel)) for c in cfg.controllers}
+    valve = (ModbusValve(device(cfg.valve, cfg.valve.name), cfg.valve.coil,
+                         cfg.valve.open_when_energised) if cfg.valve else None)
+    stage = (ModbusRotaryStage(device(cfg.stage, cfg.stage.name), cfg.stage.tolerance_deg)
+             if cfg.stage else None)
+    return Devices(frame, controllers, valve, stage, links, cfg.cameras, camera_factory)
