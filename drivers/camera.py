@@ -22,7 +22,7 @@ import os
 import threading
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Mapping, Protocol
+from typing import Any, Callable, Mapping, Protocol, runtime_checkable
 
 from drivers.errors import CameraBusyError, CameraError, DeviceStateError, NoCameraError
 
@@ -47,6 +47,7 @@ class CameraInfo:
     serial: str = ""   # empty when not read
 
 
+@runtime_checkable
 class Camera(Protocol):
     """What the service may ask of a camera."""
 
@@ -58,6 +59,7 @@ class Camera(Protocol):
     def close(self) -> None: ...
 
 
+@runtime_checkable
 class CameraBackend(Protocol):
     """The primitive operations of one camera session. Errors: ``CameraBusyError`` for the
     recoverable busy states, ``CameraError`` for anything else."""

@@ -8,7 +8,7 @@ into the specimen is negative, water out (drainage) positive, as the controller 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 from drivers import units
 from drivers.errors import DeviceStateError
@@ -25,6 +25,7 @@ class ControllerReading:
     status: tuple[str, ...]  # the status flags that are set, e.g. ("at_target",)
 
 
+@runtime_checkable
 class PressureController(Protocol):
     """What the service may ask of a pressure/volume controller."""
 

@@ -11,8 +11,10 @@ Sign convention (the product's, whatever the frame's): a positive rate compresse
 Each transaction: open the port if needed (with back-off), discard stale input, write the
 command and terminator, then (if the command has a reply) read up to the reply terminator within
 ``timeout_s``. A reply that does not match the pattern, or silence, is retried ``retries`` times,
-then raised with the bytes that came back. After a timeout the engine waits for the line to go
-quiet before the next command, so a late reply is not taken as the answer to the next question.
+then raised with the bytes that came back. After a timeout the next command first waits one more
+``timeout_s`` and discards what arrives, so a late reply is not taken as the answer to the next
+question (a reply later than twice the timeout still could be: ASCII frames carry no sequence ids).
+POSIX only (the reply wait selects on the port's file descriptor), as is gphoto2.
 """
 from __future__ import annotations
 
@@ -22,7 +24,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal, Protocol
+from typing import Literal, Protocol, runtime_checkable
 
 import serial
 
@@ -50,6 +52,7 @@ class FrameReading:
     load_kN: float          # axial load, compression positive
 
 
+@runtime_checkable
 class LoadFrame(Protocol):
     """What the service may ask of a load frame."""
 
@@ -72,11 +75,10 @@ class SerialSettings:
     encoding: str = "ascii"
     timeout_s: float = 0.5        # longest wait for one reply
     retries: int = 1              # a silent or unrecognised reply is asked again this many times
-    quiet_s: float = 0.05         # after a timeout: the line must be silent this long before the next command
 
     def __post_init__(self) -> None:
-        if self.timeout_s <= 0 or self.quiet_s < 0 or self.retries < 0:
-            raise ValueError("timeout_s must be > 0, quiet_s >= 0 and retries >= 0")
+        if self.timeout_s <= 0 or self.retries < 0:
+            raise ValueError("timeout_s must be > 0 and retries >= 0")
         if not self.reply_terminator:
             raise ValueError("reply_terminator must not be empty: replies could not be delimited")
 
@@ -159,7 +161,7 @@ class SerialLoadFrame:
         self._backoff = backoff or Backoff()
         self._serial: serial.Serial | None = None
         self._lock = threading.Lock()
-        self._unsettled = False  # a reply may still be on its way
+        self._late_reply_possible = False  # after a timeout: the reply may still be on its way
         s = profile.serial
         self._term = s.terminator.encode(s.encoding)
         self._reply_term = s.reply_terminator.encode(s.encoding)
@@ -223,20 +225,21 @@ class SerialLoadFrame:
     def _transact(self, cmd: FrameCommand, speed: float = 0.0, rate: float = 0.0) -> re.Match | None:
         text = cmd.format(speed=speed, rate=rate)
         request = text.encode(self.profile.serial.encoding) + self._term
+        shown = repr(text)
         pattern = re.compile(cmd.reply) if cmd.reply is not None else None
         if pattern is None and self.profile.confirm_writes:
             confirm = self.profile.read_displacement
             request += confirm.format().encode(self.profile.serial.encoding) + self._term
             pattern = re.compile(confirm.reply or "")
-            text = f"{text}' + '{confirm.format()}"
+            shown = f"{text!r} + {confirm.format()!r}"
         attempts = 1 + self.profile.serial.retries
         with self._lock:
             last: DeviceError | None = None
             for _ in range(attempts):
                 port = self._ensure_open()
                 try:
-                    if self._unsettled:
-                        self._wait_quiet(port)
+                    if self._late_reply_possible:
+                        self._discard_late_reply(port)
                     port.reset_input_buffer()
                     port.write(request)
                     if pattern is None:
@@ -245,23 +248,23 @@ class SerialLoadFrame:
                 except _LINK_ERRORS as exc:
                     self._broken()
                     raise DeviceConnectionError(self.device, self.port,
-                                                f"link broke during {text!r} ({exc})") from exc
+                                                f"link broke during {shown} ({exc})") from exc
                 if not raw.endswith(self._reply_term):
-                    self._unsettled = True
+                    self._late_reply_possible = True
                     last = DeviceTimeout(self.device, self.port,
-                                         f"no complete reply to {text!r} within "
+                                         f"no complete reply to {shown} within "
                                          f"{self.profile.serial.timeout_s} s "
                                          f"({attempts} attempt{'s' if attempts > 1 else ''})", raw)
                     continue
                 reply = raw[:-len(self._reply_term)].decode(
                     self.profile.serial.encoding, errors="replace").strip("\r\n")
                 if self._error is not None and self._error.search(reply):
-                    raise DeviceRejected(self.device, self.port, f"refused {text!r}", raw)
+                    raise DeviceRejected(self.device, self.port, f"refused {shown}", raw)
                 match = pattern.fullmatch(reply)
                 if match is None:
-                    self._unsettled = True
                     last = DeviceReplyError(self.device, self.port,
-                                            f"reply to {text!r} does not match {cmd.reply!r}", raw)
+                                            f"reply to {shown} does not match {pattern.pattern!r}",
+                                            raw)
                     continue
                 return match
             assert last is not None
@@ -281,16 +284,14 @@ class SerialLoadFrame:
         end = buf.index(self._reply_term) + len(self._reply_term)
         return buf[:end]
 
-    def _wait_quiet(self, port: serial.Serial) -> None:
-        """Discard input until the line has been silent for ``quiet_s`` (at most ``timeout_s``)."""
-        s = self.profile.serial
-        deadline = time.monotonic() + s.timeout_s
-        while time.monotonic() < deadline:
-            ready, _, _ = select.select([port.fileno()], [], [], s.quiet_s)
-            if not ready:
-                break
-            port.read(max(1, port.in_waiting))
-        self._unsettled = False
+    def _discard_late_reply(self, port: serial.Serial) -> None:
+        """After a timeout, give the late reply ``timeout_s`` more to arrive, and throw it away."""
+        end = time.monotonic() + self.profile.serial.timeout_s
+        while (remaining := end - time.monotonic()) > 0:
+            ready, _, _ = select.select([port.fileno()], [], [], remaining)
+            if ready:
+                port.read(max(1, port.in_waiting))
+        self._late_reply_possible = False
 
     def _ensure_open(self) -> serial.Serial:
         if self._serial is not None:
@@ -307,7 +308,6 @@ class SerialLoadFrame:
             self._backoff.failed()
             raise DeviceConnectionError(self.device, self.port, f"cannot open the port ({exc})") from exc
         self._backoff.succeeded()
-        self._unsettled = True  # whatever the device sent before we listened is stale
         return self._serial
 
     def _broken(self) -> None:

@@ -8,7 +8,7 @@ controller may still show the flag from the previous station.
 from __future__ import annotations
 
 import time
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 from drivers import units
 from drivers.errors import DeviceStateError, DeviceTimeout
@@ -17,6 +17,7 @@ from drivers.modbus import ModbusDevice
 __all__ = ["RotaryStage", "ModbusRotaryStage"]
 
 
+@runtime_checkable
 class RotaryStage(Protocol):
     """What the service may ask of a rotary stage."""
 

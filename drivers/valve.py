@@ -1,7 +1,7 @@
 """Drainage valve switched by a coil of a Modbus relay module (FC05), read back after every write."""
 from __future__ import annotations
 
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 from drivers.errors import DeviceStateError
 from drivers.modbus import ModbusDevice
@@ -9,6 +9,7 @@ from drivers.modbus import ModbusDevice
 __all__ = ["Valve", "ModbusValve"]
 
 
+@runtime_checkable
 class Valve(Protocol):
     """What the service may ask of a valve."""
 

@@ -15,6 +15,7 @@ from dataclasses import replace
 from typing import Callable
 
 from drivers.errors import DeviceError
+from photosoil_lab.config import ConfigError
 from photosoil_lab.rig_config import (DevicesConfig, frame_profile, load_devices, open_devices,
                                       register_map)
 
@@ -126,17 +127,38 @@ class SimulatedDevices:
 
     def __init__(self, cfg: DevicesConfig, clock_speed: float = 1.0) -> None:
         from drivers.camera import CameraInfo, TetheredCamera
-        from tests.fakes.camera_sim import SimCameraBackend
-        from tests.fakes.clock import SimClock
-        from tests.fakes.loadframe_sim import LoadFrameSim
-        from tests.fakes.modbus_sim import ModbusSim, SimUnit
-        from tests.fakes.world import default_world
+        try:
+            from tests.fakes.camera_sim import SimCameraBackend
+            from tests.fakes.clock import SimClock
+            from tests.fakes.loadframe_sim import DIALECTS, LoadFrameSim
+            from tests.fakes.modbus_sim import ModbusSim, SimUnit
+            from tests.fakes.world import default_world
+        except ImportError as exc:   # installed without the tests package
+            raise SystemExit("photosoil devices --simulate needs the simulated devices "
+                             f"(tests/fakes): run it from a source checkout ({exc})") from exc
 
         self.world = default_world(clock=SimClock(speed=clock_speed))
         self._closers: list[Callable[[], None]] = []
+        try:
+            self._start(cfg, LoadFrameSim, DIALECTS, ModbusSim, SimUnit)
+        except BaseException:
+            self.close()
+            raise
+        self._backends = {
+            c.name: SimCameraBackend(self.world, camera=i, scale=0.02,
+                                     info=CameraInfo("Simulated DSLR", c.port or f"sim:{i}",
+                                                     c.serial or f"SIM{i:04d}"))
+            for i, c in enumerate(cfg.cameras)}
+        self._camera_cls = TetheredCamera
+
+    def _start(self, cfg: DevicesConfig, LoadFrameSim, DIALECTS, ModbusSim, SimUnit) -> None:
         frame = cfg.frame
         if frame is not None:
-            sim = LoadFrameSim(self.world, frame_profile(cfg).name)
+            profile = frame_profile(cfg).name
+            if profile not in DIALECTS:
+                raise ConfigError(f"{cfg.source}: [devices.frame] profile {profile!r}: no simulated "
+                                  f"frame speaks it (simulated: {', '.join(DIALECTS)})")
+            sim = LoadFrameSim(self.world, profile)
             self._closers.append(sim.close)
             frame = replace(frame, port=sim.path)
         links = []
@@ -154,12 +176,6 @@ class SimulatedDevices:
             links.append(replace(link, host="127.0.0.1", tcp_port=msim.tcp_port)
                          if link.transport == "tcp" else replace(link, serial_port=msim.path))
         self.config = replace(cfg, frame=frame, links=tuple(links))
-        self._backends = {
-            c.name: SimCameraBackend(self.world, camera=i, scale=0.02,
-                                     info=CameraInfo("Simulated DSLR", c.port or f"sim:{i}",
-                                                     c.serial or f"SIM{i:04d}"))
-            for i, c in enumerate(cfg.cameras)}
-        self._camera_cls = TetheredCamera
 
     def camera(self, cam_cfg):
         return self._camera_cls(self._backends[cam_cfg.name], cam_cfg.name,

@@ -11,7 +11,7 @@ from __future__ import annotations
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Literal
+from typing import Any, Callable, Literal
 
 from drivers.camera import TetheredCamera, open_camera
 from drivers.controllers import ModbusPressureController
@@ -76,7 +76,7 @@ class DevicesConfig:
     valve: ValveConfig | None = None
     stage: StageConfig | None = None
     cameras: tuple[CameraConfig, ...] = ()
-    base_dir: str = field(default=".", compare=False)   # where relative map/profile paths start
+    source: str = field(default="<config>", compare=False)  # the rig file (set by load_devices)
 
     def __post_init__(self) -> None:
         names = [link.name for link in self.links]
@@ -103,8 +103,10 @@ class DevicesConfig:
         if self.stage:
             yield "stage", self.stage
 
-    def link(self, name: str) -> ModbusLinkSettings:
-        return next(link for link in self.links if link.name == name)
+    @property
+    def base_dir(self) -> str:
+        """Where relative map and profile paths start: the rig file's folder."""
+        return str(Path(self.source).parent)
 
 
 def load_devices(path: str | Path) -> DevicesConfig:
@@ -118,7 +120,7 @@ def load_devices(path: str | Path) -> DevicesConfig:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
     if "devices" not in data:
         raise ConfigError(f"{path}: no [devices] section")
-    section = {"devices": {**data["devices"], "base_dir": str(path.parent)}}
+    section = {"devices": {**data["devices"], "source": str(path)}}
     return config_from_dict(section, _RigDevices, source=str(path)).devices
 
 
@@ -187,14 +189,23 @@ def open_devices(cfg: DevicesConfig,
     """Build every configured driver (nothing is opened until first used)."""
     links = {s.name: ModbusLink(s) for s in cfg.links}
 
+    def build(what: str, make: Callable[[], Any]) -> Any:
+        try:
+            return make()
+        except ValueError as exc:   # a map that does not fit the device kind, a bad unit id
+            raise ConfigError(f"{cfg.source}: [devices.{what}] {exc}") from exc
+
     def device(dev, name: str) -> ModbusDevice:
         return ModbusDevice(links[dev.link], register_map(cfg, dev.map), dev.unit_id, name)
 
-    frame = (SerialLoadFrame(cfg.frame.port, frame_profile(cfg), cfg.frame.name)
+    frame = (build("frame", lambda: SerialLoadFrame(cfg.frame.port, frame_profile(cfg), cfg.frame.name))
              if cfg.frame else None)
-    controllers = {c.channel: ModbusPressureController(device(c, c.channel)) for c in cfg.controllers}
-    valve = (ModbusValve(device(cfg.valve, cfg.valve.name), cfg.valve.coil,
-                         cfg.valve.open_when_energised) if cfg.valve else None)
-    stage = (ModbusRotaryStage(device(cfg.stage, cfg.stage.name), cfg.stage.tolerance_deg)
-             if cfg.stage else None)
+    controllers = {c.channel: build(f"controllers ({c.channel})",
+                                    lambda c=c: ModbusPressureController(device(c, c.channel)))
+                   for c in cfg.controllers}
+    v, st = cfg.valve, cfg.stage
+    valve = (build("valve", lambda: ModbusValve(device(v, v.name), v.coil, v.open_when_energised))
+             if v else None)
+    stage = (build("stage", lambda: ModbusRotaryStage(device(st, st.name), st.tolerance_deg))
+             if st else None)
     return Devices(frame, controllers, valve, stage, links, cfg.cameras, camera_factory)

@@ -113,8 +113,8 @@ class CellStickers:
     first_id: int = 300
     marker_mm: float = 7.0
     ring_z_mm: tuple[float, ...] = (-22.0, 160.0)   # clear of the pedestal and cap rings
-    per_ring: int = 36
-    strips: int = 4
+    per_ring: int = 48
+    strips: int = 6
     strip_z_mm: tuple[float, float] = (-30.0, 170.0)
     per_strip: int = 16
     theta0_deg: float = 5.0

@@ -545,8 +545,7 @@ def undistort_px(uv, K, dist):
         r = uv - uv_hat
         if np.max(np.abs(r)) < 1e-10:
             break
-        for i in range(len(xy)):
-            xy[i] += np.linalg.solve(jac[i], r[i])
+        xy += np.linalg.solve(jac, r[:, :, None])[:, :, 0]
     return xy
 
 
@@ -560,9 +559,6 @@ def _distort(xy, K, dist, want_jac=False):
     # d uv / d tvec equals d uv / d X for R = I; at Z = 1, d/dx = d/dtx
     Jt = J[:, 3:6].reshape(-1, 2, 3)[:, :, :2]
     return uv, Jt
-
-
-END_PIXELS = 3  # window-end pixels averaged for the dark and light levels
 
 
 def _edge_positions(img, a, b, inside, half_w, end_margin_px, across=None):
@@ -610,7 +606,7 @@ def _edge_positions(img, a, b, inside, half_w, end_margin_px, across=None):
         if side is None:
             side = 1.0 if np.median(prof[:, -1] - prof[:, 0]) < 0 else -1.0
         dark_low = side < 0  # dark side at the low-index end of the window
-        k = END_PIXELS
+        k = int(np.clip(half_w - 2, 1, 3))  # end pixels averaged for the levels, on plateau
         dark_end = (prof[:, :k] if dark_low else prof[:, -k:]).mean(1)
         light_end = (prof[:, -k:] if dark_low else prof[:, :k]).mean(1)
         st = pos0[:, 0]

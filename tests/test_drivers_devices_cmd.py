@@ -71,3 +71,13 @@ def test_rig_file_mistakes_name_the_file_and_the_key(tmp_path):
     rig.write_text('[devices.frame]\nport = "/dev/ttyUSB0"\nprofile = "instron-5500"\n')
     with pytest.raises(ConfigError, match="frame profile 'instron-5500': not a shipped one"):
         open_devices(load_devices(rig))
+
+
+def test_a_map_that_cannot_serve_the_device_is_a_config_error(tmp_path):
+    rig = tmp_path / "rig.toml"
+    rig.write_text('[[devices.links]]\nname = "io"\ntransport = "tcp"\nhost = "127.0.0.1"\n'
+                   '[[devices.controllers]]\nchannel = "cell"\nlink = "io"\nunit_id = 1\n'
+                   'map = "relay-module-coils"\n')
+    with pytest.raises(ConfigError, match=r"rig.toml: \[devices.controllers \(cell\)\] cell: map "
+                                          r"'relay-module-coils' cannot serve a pressure controller"):
+        open_devices(load_devices(rig))

@@ -183,7 +183,7 @@ def test_a_late_reply_is_never_taken_for_the_next_answer(world):
     with LoadFrameSim(world, "tinius-olsen-ascii") as sim:
         frame = SerialLoadFrame(sim.path, profile("tinius-olsen-ascii", timeout_s=0.2, retries=0))
         frame.read()
-        sim.faults.arm("delay", seconds=0.35)
+        sim.faults.arm("delay", seconds=0.3)   # between one and two timeouts
         with pytest.raises(DeviceTimeout):
             frame.read()          # RP's reply arrives after the driver gave up
         r = frame.read()

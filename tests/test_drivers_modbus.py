@@ -79,21 +79,21 @@ def test_register_encodings_by_hand():
     assert decode_registers([0xFFFF], "uint16") == 65535
 
 
-def test_the_simulated_devices_put_the_bytes_where_the_maps_say(rig):
+def test_the_simulated_devices_put_the_bytes_where_the_maps_say():
     """Raw registers read with a plain pymodbus client, compared with hand-worked values."""
-    rig.world.set_pressure_target("cell", 100.0)
-    rig.world.set_pressure_target("back", 7000.0)
-    if rig.sim.transport != "tcp":
-        pytest.skip("checked once, over TCP")
-    client = ModbusTcpClient("127.0.0.1", port=rig.sim.tcp_port, timeout=1)
-    assert client.connect()
-    try:
-        # float32 ABCD, manual address 1 → wire address 0
-        assert client.read_holding_registers(0, count=2, device_id=1).registers == [0x42C8, 0]
-        # int32 CDAB in 0.1 kPa counts at address 102: 70000 counts
-        assert client.read_holding_registers(102, count=2, device_id=2).registers == [0x1170, 1]
-    finally:
-        client.close()
+    world = default_world(clock=SimClock(speed=None))
+    world.set_pressure_target("cell", 100.0)
+    world.set_pressure_target("back", 7000.0)
+    with ModbusSim(world, sim_units(), transport="tcp") as sim:
+        client = ModbusTcpClient("127.0.0.1", port=sim.tcp_port, timeout=1)
+        assert client.connect()
+        try:
+            # float32 ABCD, manual address 1 → wire address 0
+            assert client.read_holding_registers(0, count=2, device_id=1).registers == [0x42C8, 0]
+            # int32 CDAB in 0.1 kPa counts at address 102: 70000 counts
+            assert client.read_holding_registers(102, count=2, device_id=2).registers == [0x1170, 1]
+        finally:
+            client.close()
 
 
 def test_map_mistakes_are_caught_when_loading():
@@ -211,17 +211,25 @@ def test_garbled_replies_time_out_showing_what_came(rig):
     rig.back.read()
 
 
-def test_slow_and_late_replies(rig):
+def test_a_slow_reply_within_the_timeout_is_fine(rig):
     rig.sim.faults.arm("delay", seconds=0.1)
-    rig.cell.read()                       # slower than usual, within the timeout
-    rig.world.set_pressure_target("cell", 55.0)
-    rig.sim.faults.arm("delay", seconds=0.4)
-    try:
-        rig.cell.read()                   # the retry may or may not get through
-    except DeviceTimeout:
-        pass
-    time.sleep(0.5)
-    assert rig.cell.read().target_kPa == pytest.approx(55.0)   # no stale reply taken as this one
+    rig.cell.read()
+
+
+@pytest.mark.parametrize("transport", ["tcp", "rtu"])
+def test_a_late_reply_is_a_timeout_and_is_not_taken_for_a_later_answer(transport):
+    world = default_world(clock=SimClock(speed=None))
+    with ModbusSim(world, sim_units(), transport=transport) as sim:
+        link = link_to(sim, retries=0)
+        cell = Rig(world, sim, link).cell
+        world.set_pressure_target("cell", 55.0)
+        sim.faults.arm("delay", seconds=0.4)
+        with pytest.raises(DeviceTimeout, match="within 0.25 s"):
+            cell.read()
+        time.sleep(0.3)                   # the late reply (target 55) arrives meanwhile
+        world.set_pressure_target("cell", 77.0)
+        assert cell.read().target_kPa == pytest.approx(77.0)
+        link.close()
 
 
 def test_dropped_tcp_connections_are_reopened_at_once():

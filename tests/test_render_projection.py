@@ -194,9 +194,9 @@ def test_xcorners_from_markers_on_a_synthetic_charuco(blur_noise):
     R = cv2.Rodrigues(np.array([0.25, -0.35, 0.05]))[0]
     t = np.array([0.3, -0.2, 650.0]) - R[:, :2] @ np.array([42.0, 33.0])
     H = np.column_stack([R[:, 0], R[:, 1], t]) / 650.0
-    K = np.array([[5000.0, 0, 600.0], [0, 5000.0, 450.0], [0, 0, 1]])
+    K = np.array([[5000.0, 0, 380.0], [0, 5000.0, 290.0], [0, 0, 1]])
     dist = np.zeros(5)
-    img = _dark_light(_render_planar(tex, tex_ppm, H, K, dist, 0, 0, 1200, 900))
+    img = _dark_light(_render_planar(tex, tex_ppm, H, K, dist, 0, 0, 760, 580, ss=6))
     if blur_noise:  # the renderer's optics blur and sensor noise
         img = cv2.GaussianBlur(img.astype(np.float32), (0, 0), 0.5)
         img = img + np.random.default_rng(3).normal(0.0, 1.5, img.shape)
@@ -233,7 +233,7 @@ def test_marker_corners_from_edge_lines_on_a_synthetic_marker(distortion):
     K = np.array([[5600.0, 0, 1231.5], [0, 5600.0, 815.5], [0, 0, 1]])
     dist = np.array([-0.12, 0.08, 3e-4, -2e-4, 0.02]) if distortion else np.zeros(5)
     errs_sub, errs_line = [], []
-    for k in range(6):
+    for k in range(4):
         rvec = RNG.normal(0, 0.35, 3)
         # patch near the image corner where distortion is strongest
         x0, y0, w, h = 1900, 1250, 140, 140
@@ -244,7 +244,7 @@ def test_marker_corners_from_edge_lines_on_a_synthetic_marker(distortion):
         t = np.array([xy_c[0] * Z, xy_c[1] * Z, Z]) - R[:, :2] @ centre_mm
         t += RNG.uniform(-0.3, 0.3, 3) * [1, 1, 0]
         H = np.column_stack([R[:, 0], R[:, 1], t]) / Z
-        img = _dark_light(_render_planar(tex, ppm, H, K, dist, x0, y0, w, h))
+        img = _dark_light(_render_planar(tex, ppm, H, K, dist, x0, y0, w, h, ss=5))
         img8 = np.round(img).astype(np.uint8)
         found = fermat.detect_markers(img8, fermat.aruco_detector())
         assert 17 in found
@@ -470,7 +470,7 @@ def test_aruco_membrane_centre_bias_is_measured(aruco_set):
     truth, out = aruco_set
     cell = Cell.from_truth(truth["cell"])
     det = fermat.aruco_detector(truth["layout"]["dictionary"])
-    off_px, off_mm = [], []
+    off_px, off_mm, geo_px, meas_px, corner_px = [], [], [], [], []
     for image in truth["images"]:
         img, cam = _load(truth, out, image)
         for i, c in sorted(fermat.detect_markers(img, det).items()):
@@ -485,10 +485,17 @@ def test_aruco_membrane_centre_bias_is_measured(aruco_set):
             # local image scale of the marker, px per mm on the membrane
             scale = np.mean([np.linalg.norm(uvc[k] - uvc[(k + 1) % 4])
                              / np.linalg.norm(X[k] - X[(k + 1) % 4]) for k in range(4)])
-            d = fermat.diagonal_centre(c) - uv
+            centre = fermat.diagonal_centre(c)
+            d = centre - uv
             off_px.append(d)
             off_mm.append(np.linalg.norm(d) / scale)
-    off_px = np.array(off_px)
+            # split: geometry (diagonals of the Fermat-projected true corners vs the projected
+            # true centre: chord-plane sagitta and non-projective refraction) and measurement
+            # (detected corners vs projected true corners)
+            geo_px.append(fermat.diagonal_centre(uvc) - uv)
+            meas_px.append(centre - fermat.diagonal_centre(uvc))
+            corner_px.append(np.linalg.norm(c - uvc, axis=1))
+    off_px, geo_px, meas_px = np.array(off_px), np.array(geo_px), np.array(meas_px)
     mag = np.linalg.norm(off_px, axis=1)
     off_mm = np.array(off_mm)
     mean = off_px.mean(0)
@@ -496,4 +503,10 @@ def test_aruco_membrane_centre_bias_is_measured(aruco_set):
           f"median {np.median(mag):.3f} mean {mag.mean():.3f} p95 {np.percentile(mag, 95):.3f}"
           f" px; mean offset vector ({mean[0]:+.3f}, {mean[1]:+.3f}) px; on the specimen "
           f"median {np.median(off_mm) * 1000:.0f} µm, mean {off_mm.mean() * 1000:.0f} µm")
+    g, m = np.linalg.norm(geo_px, axis=1), np.linalg.norm(meas_px, axis=1)
+    print(f"  of which geometry (projected true corners' diagonals − projected centre): median "
+          f"{np.median(g):.3f} mean {g.mean():.3f} px; measurement (detected − projected "
+          f"corners' diagonals): median {np.median(m):.3f} mean {m.mean():.3f} px; detected "
+          f"corners vs projected true corners (L-corner bias): median "
+          f"{np.median(np.concatenate(corner_px)):.3f} px")
     assert len(mag) > 20

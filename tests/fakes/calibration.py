@@ -16,6 +16,7 @@ from recon.camera import Pose
 from tests.fakes.render import expose, render_reflectance, write_image
 from tests.fakes.textures import CharucoTexture
 from tests.fakes.world import rotation_vector
+from tests.fakes.frames import rows_times
 
 BOARD, BEYOND = 1, 0
 TABLE_GREY = 0.35
@@ -41,8 +42,8 @@ class BoardScene:
                                       outside=TABLE_GREY)
 
     def trace(self, o, d):
-        ob = (o - self.t) @ self.R
-        db = d @ self.R
+        ob = rows_times(o - self.t, self.R)
+        db = rows_times(d, self.R)
         with np.errstate(divide="ignore", invalid="ignore"):
             s = -ob[:, 2] / db[:, 2]
         p = ob + s[:, None] * db

@@ -16,6 +16,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from tests.fakes.frames import rows_times
 
 
 @dataclass(frozen=True)
@@ -63,13 +64,13 @@ class CellGeometry:
                             n_air=n_air, n_acrylic=n_acrylic, n_water=n_water)
 
     def to_local(self, x):
-        return (x - self.origin) @ self.R
+        return rows_times(x - self.origin, self.R)
 
     def dir_to_local(self, d):
-        return d @ self.R
+        return rows_times(d, self.R)
 
     def to_global(self, p):
-        return p @ self.R.T + self.origin
+        return rows_times(p, self.R.T) + self.origin
 
     def truth(self) -> dict:
         return {"origin": self.origin.tolist(), "R": self.R.tolist(),

@@ -9,6 +9,7 @@ in chunks on a process pool (fork), so the whole image uses every core.
 """
 from __future__ import annotations
 
+import functools
 import json
 import os
 import threading
@@ -24,16 +25,32 @@ import numpy as np
 from recon.camera import CameraModel, Pose
 from tests.fakes.scene import Scene
 from tests.fakes.world_config import RenderConfig
+from tests.fakes.frames import rows_times
 
 CHUNK_ROWS = 48
 _JOB = None   # (scene, camera, pose, supersample) in forked workers
 
 
-def _rays(camera: CameraModel, pose: Pose, u, v):
-    xn, yn = camera.pixel_to_normalized(u, v, iterations=4)
+@functools.lru_cache(maxsize=4)
+def _normalized_grid(camera: CameraModel):
+    """Undistorted normalised coordinates of every pixel centre (float32, H×W): the same for
+    every photo a camera takes, so computed once (and shared with forked workers)."""
+    vv, uu = np.mgrid[0:camera.height, 0:camera.width].astype(np.float64)
+    xn, yn = camera.pixel_to_normalized(uu, vv, iterations=4)
+    return xn.astype(np.float32), yn.astype(np.float32)
+
+
+def _rays(camera: CameraModel, pose: Pose, u=None, v=None, rows=None):
+    """Rays (origin, unit direction; world frame) through pixel positions (u, v), or through
+    the centres of pixel ``rows`` (a slice) from the cached grid."""
+    if rows is not None:
+        gx, gy = _normalized_grid(camera)
+        xn, yn = gx[rows].ravel().astype(np.float64), gy[rows].ravel().astype(np.float64)
+    else:
+        xn, yn = camera.pixel_to_normalized(u, v, iterations=4)
     dc = np.stack([xn, yn, np.ones_like(xn)], axis=-1)
     dc /= np.linalg.norm(dc, axis=-1, keepdims=True)
-    d = dc @ pose.R            # = (R^T dc^T)^T
+    d = rows_times(dc, pose.R)          # = (R^T dc^T)^T
     o = np.broadcast_to(pose.centre, d.shape)
     return np.ascontiguousarray(o), d
 
@@ -68,10 +85,9 @@ def _footprint(kind, row, a, b):
 def _render_rows(scene: Scene, camera: CameraModel, pose: Pose, r0: int, r1: int, n_ss: int):
     W = camera.width
     lo, hi = max(r0 - 1, 0), min(r1 + 1, camera.height)
-    vv, uu = np.mgrid[lo:hi, 0:W].astype(np.float64)
-    o, d = _rays(camera, pose, uu.ravel(), vv.ravel())
+    o, d = _rays(camera, pose, rows=slice(lo, hi))
     kind, row, a, b = scene.trace(o, d)
-    shape = uu.shape
+    shape = (hi - lo, W)
     kind, row, a, b = (x.reshape(shape) for x in (kind, row, a, b))
     ha, hb = _footprint(kind, row, a, b)
     value = scene.shade(kind.ravel(), row.ravel(), a.ravel(), b.ravel(), ha.ravel(), hb.ravel()).reshape(shape)
@@ -119,6 +135,7 @@ def render_reflectance(scene: Scene, camera: CameraModel, pose: Pose, supersampl
             out[r0:r1] = _render_rows(scene, camera, pose, r0, r1, supersample)
         return out
     _JOB = (scene, camera, pose, supersample)
+    _normalized_grid(camera)   # computed once here, inherited by the forked workers
     try:
         with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("fork")) as pool:
             for r0, block in pool.map(_worker, chunks):

@@ -17,6 +17,7 @@ from recon.targets import TargetLayout
 from tests.fakes.cell import CellGeometry, intersect_quadric, quadric_normal, refract
 from tests.fakes.specimen import SpecimenGeometry
 from tests.fakes.textures import PAPER, CharucoTexture, MarkerTable
+from tests.fakes.frames import rows_times
 
 # surface kinds
 BACKDROP, PLATE, TIR, STICKER_FRONT, STICKER_BACK, MEMBRANE, PEDESTAL, CAP, RAM = range(9)
@@ -123,14 +124,22 @@ class Scene:
         row = np.full(n, -1)
         a = np.zeros(n)
         b = np.zeros(n)
+        dxy = np.hypot(d[:, 0], d[:, 1])
         for p_i, post in enumerate(self.layout.control):
+            hw = post.width_mm / 2
+            # cull: rays whose horizontal line passes the post axis farther than its half-diagonal
+            rx, ry = post.centre_mm[0] - o[:, 0], post.centre_mm[1] - o[:, 1]
+            near = np.abs(rx * d[:, 1] - ry * d[:, 0]) <= (hw * 1.4143 + 1e-6) * dxy
+            sel = np.flatnonzero(near)
+            if sel.size == 0:
+                continue
             rot = np.deg2rad(post.rotation_deg)
             c, s = np.cos(rot), np.sin(rot)
-            ox = (o[:, 0] - post.centre_mm[0]) * c + (o[:, 1] - post.centre_mm[1]) * s
-            oy = -(o[:, 0] - post.centre_mm[0]) * s + (o[:, 1] - post.centre_mm[1]) * c
-            dx = d[:, 0] * c + d[:, 1] * s
-            dy = -d[:, 0] * s + d[:, 1] * c
-            hw = post.width_mm / 2
+            os_, ds_ = o[sel], d[sel]
+            ox = (os_[:, 0] - post.centre_mm[0]) * c + (os_[:, 1] - post.centre_mm[1]) * s
+            oy = -(os_[:, 0] - post.centre_mm[0]) * s + (os_[:, 1] - post.centre_mm[1]) * c
+            dx = ds_[:, 0] * c + ds_[:, 1] * s
+            dy = -ds_[:, 0] * s + ds_[:, 1] * c
             with np.errstate(divide="ignore", invalid="ignore"):
                 tx1, tx2 = (-hw - ox) / dx, (hw - ox) / dx
                 ty1, ty2 = (-hw - oy) / dy, (hw - oy) / dy
@@ -138,25 +147,26 @@ class Scene:
             tyn, tyf = np.minimum(ty1, ty2), np.maximum(ty1, ty2)
             t_enter = np.maximum(txn, tyn)
             t_exit = np.minimum(txf, tyf)
-            hit = (t_enter <= t_exit) & (t_enter > 1e-6) & (t_enter < best_t)
+            hit = (t_enter <= t_exit) & (t_enter > 1e-6) & (t_enter < best_t[sel])
             if not hit.any():
                 continue
+            sel, t_enter, dx, dy, ox, oy, txn, tyn = (x[hit] for x in (sel, t_enter, dx, dy, ox, oy, txn, tyn))
             x_face = txn >= tyn
             sx = np.sign(np.where(x_face, -dx, -dy))     # which side of the slab was entered
             face = np.where(x_face, np.where(sx > 0, 0, 2), np.where(sx > 0, 1, 3))
-            pz = o[:, 2] + t_enter * d[:, 2]
+            pz = o[sel, 2] + t_enter * d[sel, 2]
             lx, ly = ox + t_enter * dx, oy + t_enter * dy
             # viewer's right on face f (normal at rot + 90f): (−sin, cos) of that angle
             right = np.select([face == 0, face == 1, face == 2], [ly, -lx, -ly], lx)
             zs = np.array(post.z_mm)
             zi = np.argmin(np.abs(pz[:, None] - zs[None, :]), axis=1)
-            ids = post.first_id + face * len(zs) + zi
-            rows = np.array([self.posts.index.get(int(i), -1) for i in range(post.first_id, post.first_id + post.count)])
-            best_t = np.where(hit, t_enter, best_t)
-            kind = np.where(hit, POST0 + 4 * p_i + face, kind)
-            row = np.where(hit, rows[ids - post.first_id], row)
-            a = np.where(hit, right, a)
-            b = np.where(hit, -(pz - zs[zi]), b)
+            ids = face * len(zs) + zi
+            rows = np.array([self.posts.index[i] for i in post.ids])
+            best_t[sel] = t_enter
+            kind[sel] = POST0 + 4 * p_i + face
+            row[sel] = rows[ids]
+            a[sel] = right
+            b[sel] = -(pz - zs[zi])
         return best_t, kind, row, a, b
 
     # ---- specimen ---------------------------------------------------------------------------
@@ -326,7 +336,7 @@ class Scene:
         t3 = intersect_quadric(cell.inner, p2, d3, far=True)
         # specimen, in its own frame
         g = cell.to_global(p2)
-        dg = d3 @ cell.R.T
+        dg = rows_times(d3, cell.R.T)
         os_, ds_ = self.spec.to_specimen(g), self.spec.dir_to_specimen(dg)
         hit, _, hidx, part, p0 = self.trace_specimen(os_, ds_, np.nan_to_num(t3, nan=0.0))
         sel = idx[hidx]
@@ -362,7 +372,7 @@ class Scene:
         d5, tir = refract(d4, quadric_normal(cell.outer, p4), cell.n_acrylic / cell.n_air)
         kind[idx[tir]], row[idx[tir]] = TIR, -1
         idx, p4, d5 = idx[~tir], p4[~tir], d5[~tir]
-        air(idx, cell.to_global(p4), d5 @ cell.R.T)
+        air(idx, cell.to_global(p4), rows_times(d5, cell.R.T))
 
     # ---- reflectance ------------------------------------------------------------------------
     def shade(self, kind, row, a, b, ha, hb):

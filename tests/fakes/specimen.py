@@ -18,6 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from tests.fakes.frames import rows_times
 from numpy.polynomial.legendre import leggauss
 
 
@@ -125,13 +126,13 @@ class SpecimenGeometry:
 
     # ---- frames -------------------------------------------------------------------------
     def to_global(self, p):
-        return p @ self.R.T + self.origin
+        return rows_times(p, self.R.T) + self.origin
 
     def to_specimen(self, x):
-        return (x - self.origin) @ self.R
+        return rows_times(x - self.origin, self.R)
 
     def dir_to_specimen(self, d):
-        return d @ self.R
+        return rows_times(d, self.R)
 
     # ---- material points ----------------------------------------------------------------
     def membrane_point(self, Theta, Z):
