@@ -27,7 +27,7 @@ from typing import Any, Callable, Mapping, Protocol, runtime_checkable
 from drivers.errors import CameraBusyError, CameraError, DeviceStateError, NoCameraError
 
 __all__ = ["Camera", "CameraBackend", "CameraInfo", "TetheredCamera", "Gphoto2Backend",
-           "list_cameras", "open_camera", "SETTING_NAMES"]
+           "list_cameras", "open_camera", "choose_camera", "SETTING_NAMES"]
 
 # logical setting -> config names that cameras use for it (Canon first, then Nikon/Sony)
 SETTING_NAMES: dict[str, tuple[str, ...]] = {
@@ -377,7 +377,13 @@ def _read_serial(info: CameraInfo) -> str:
 def open_camera(port: str | None = None, serial: str | None = None, name: str = "camera",
                 call_timeout_s: float = 10.0, busy_retries: int = 2) -> TetheredCamera:
     """Open the camera on ``port``, or the one with serial number ``serial``, or the only one."""
-    cameras = list_cameras(read_serials=serial is not None)
+    chosen = choose_camera(list_cameras(read_serials=serial is not None), port, serial, name)
+    return TetheredCamera(Gphoto2Backend(chosen, name), name, call_timeout_s, busy_retries)
+
+
+def choose_camera(cameras: list[CameraInfo], port: str | None, serial: str | None,
+                  name: str = "camera") -> CameraInfo:
+    """The one camera of ``cameras`` on ``port`` or with ``serial`` (or the only one)."""
     where = port or (f"serial {serial}" if serial else "usb")
     if not cameras:
         raise NoCameraError(name, where, "no camera found (gphoto2 autodetect saw none): check the "
@@ -394,4 +400,4 @@ def open_camera(port: str | None = None, serial: str | None = None, name: str = 
                          for c in cameras)
         raise NoCameraError(name, where, f"no camera matches (found: {seen}); "
                             "name one by port or serial")
-    return TetheredCamera(Gphoto2Backend(chosen[0], name), name, call_timeout_s, busy_retries)
+    return chosen[0]

@@ -14,6 +14,7 @@ import sys
 from dataclasses import replace
 from typing import Callable
 
+from drivers.camera import TetheredCamera
 from drivers.errors import DeviceError
 from photosoil_lab.config import ConfigError
 from photosoil_lab.rig_config import (DevicesConfig, frame_profile, load_devices, open_devices,
@@ -126,7 +127,15 @@ class SimulatedDevices:
     """The fakes for every device a rig file configures, and the config rewritten to reach them."""
 
     def __init__(self, cfg: DevicesConfig, clock_speed: float = 1.0) -> None:
-        from drivers.camera import CameraInfo, TetheredCamera
+        self._closers: list[Callable[[], None]] = []
+        try:
+            self._start(cfg, clock_speed)
+        except BaseException:
+            self.close()
+            raise
+
+    def _start(self, cfg: DevicesConfig, clock_speed: float) -> None:
+        from drivers.camera import CameraInfo
         try:
             from tests.fakes.camera_sim import SimCameraBackend
             from tests.fakes.clock import SimClock
@@ -136,22 +145,12 @@ class SimulatedDevices:
         except ImportError as exc:   # installed without the tests package
             raise SystemExit("photosoil devices --simulate needs the simulated devices "
                              f"(tests/fakes): run it from a source checkout ({exc})") from exc
-
         self.world = default_world(clock=SimClock(speed=clock_speed))
-        self._closers: list[Callable[[], None]] = []
-        try:
-            self._start(cfg, LoadFrameSim, DIALECTS, ModbusSim, SimUnit)
-        except BaseException:
-            self.close()
-            raise
         self._backends = {
             c.name: SimCameraBackend(self.world, camera=i, scale=0.02,
                                      info=CameraInfo("Simulated DSLR", c.port or f"sim:{i}",
                                                      c.serial or f"SIM{i:04d}"))
             for i, c in enumerate(cfg.cameras)}
-        self._camera_cls = TetheredCamera
-
-    def _start(self, cfg: DevicesConfig, LoadFrameSim, DIALECTS, ModbusSim, SimUnit) -> None:
         frame = cfg.frame
         if frame is not None:
             profile = frame_profile(cfg).name
@@ -177,9 +176,9 @@ class SimulatedDevices:
                          if link.transport == "tcp" else replace(link, serial_port=msim.path))
         self.config = replace(cfg, frame=frame, links=tuple(links))
 
-    def camera(self, cam_cfg):
-        return self._camera_cls(self._backends[cam_cfg.name], cam_cfg.name,
-                                cam_cfg.call_timeout_s, cam_cfg.busy_retries)
+    def camera(self, cam_cfg) -> TetheredCamera:
+        return TetheredCamera(self._backends[cam_cfg.name], cam_cfg.name,
+                              cam_cfg.call_timeout_s, cam_cfg.busy_retries)
 
     def close(self) -> None:
         for close in reversed(self._closers):

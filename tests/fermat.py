@@ -13,11 +13,17 @@ the analytic gradient and Hessian (scipy ``trust-exact``, then polished); Q_out 
 in-air ray, so the pixel is ``cv2.projectPoints(Q_out)``. A point in air is projected directly,
 unless its straight line of sight crosses the cell (then it is refracted: NaN).
 
-Image measurement: ChArUco X-corners predicted from the two diagonal markers' detected corners
-(a local homography) and refined by ``cv2.cornerSubPix``; marker corners by intersecting lines
-fitted to the marker's outer edges (edge positions from pixel sums, which conserve area, so they
-carry no sub-pixel phase bias), in undistorted coordinates so that a flat marker's edges are
-straight. Units: mm and pixels; pixel (0, 0) is the centre of the top-left pixel.
+Image measurement. Edge positions come from pixel sums across the edge: area sampling and a
+symmetric blur conserve the dark area, so the sum carries no sub-pixel-phase bias.
+- ChArUco X-corners: predicted from the two diagonal markers' detected corners (a local
+  homography), then refined as the crossing of the two chessboard edges through the corner,
+  each fitted with a quadratic (the sheet is curved and refracted). ``cv2.cornerSubPix`` is
+  offered too; on sharp synthetic images with a known answer it shows ~0.07 px median
+  phase-dependent error, so it is reported, not relied on.
+- Flat marker corners (in air): lines fitted to the four outer edges in undistorted normalized
+  coordinates (where a flat marker's edges are straight), intersected, distorted back.
+  ``CORNER_REFINE_SUBPIX`` has a ~0.2 px L-corner bias (measured in the tests).
+Units: mm and pixels; pixel (0, 0) is the centre of the top-left pixel.
 """
 from __future__ import annotations
 
@@ -293,42 +299,39 @@ def snell_residuals(path: FermatPath, cell: Cell) -> dict:
     return out
 
 
-def line_crosses_cell(P_global, cam_centre_global, cell: Cell, eps_mm: float = 1e-6) -> bool:
-    """Does the open segment from P to the camera centre meet the outer wall within the tube?"""
-    P = cell.to_local(P_global)
-    Cc = cell.to_local(cam_centre_global)
+def _segment_meets_outer(P, Cc, cell: Cell, eps_mm: float = 1e-6) -> bool:
+    """Does the open segment P → Cc (local frame) meet the outer wall within the tube?"""
     d = Cc - P
     L = np.linalg.norm(d)
-    for t in _line_quadric_t(P, d, cell.outer):
-        if eps_mm / L < t < 1 and cell.z_min <= P[2] + t * d[2] <= cell.z_max:
-            return True
-    # segment wholly inside the tube (a point inside the cell is not "in air")
+    return any(eps_mm / L < t < 1 and cell.z_min <= P[2] + t * d[2] <= cell.z_max
+               for t in _line_quadric_t(P, d, cell.outer))
+
+
+def line_crosses_cell(P_global, cam_centre_global, cell: Cell, eps_mm: float = 1e-6) -> bool:
+    """Does the straight line of sight from P to the camera centre cross the cell?"""
+    P = cell.to_local(P_global)
+    if _segment_meets_outer(P, cell.to_local(cam_centre_global), cell, eps_mm):
+        return True
+    # a point inside the tube is not "in air" at all
     inside = np.hypot(P[0], P[1]) < cell.outer.radius(P[2]) - eps_mm
     return bool(inside and cell.z_min <= P[2] <= cell.z_max)
 
 
 def project_water(P, cam: Camera, cell: Cell) -> np.ndarray:
-    """Pixel of a point in the water through the two walls; NaN if not visible."""
+    """Pixel of a point in the water through the two walls; NaN if no path reaches the camera.
+
+    Occlusion by the specimen itself is not decided here: the image decides (only detected
+    targets are compared)."""
     try:
         path = fermat_path(P, cam.centre, cell)
     except ValueError:
         return np.full(2, np.nan)
-    Qg = cell.to_global(path.Q_out)
-    # the in-air ray must leave the wall outward and reach the camera from in front
+    # the in-air ray must leave the wall outward and not re-enter the cell on its way
     if np.dot(_unit(path.C - path.Q_out)[0], _normal(cell.outer, path.Q_out)) <= 0:
         return np.full(2, np.nan)
-    if line_crosses_cell_from_surface(path.Q_out, path.C, cell):
+    if _segment_meets_outer(path.Q_out, path.C, cell):
         return np.full(2, np.nan)
-    return cam.project_straight(Qg)[0]
-
-
-def line_crosses_cell_from_surface(Q_local, C_local, cell: Cell) -> bool:
-    d = C_local - Q_local
-    L = np.linalg.norm(d)
-    for t in _line_quadric_t(Q_local, d, cell.outer):
-        if 1e-6 / L < t < 1 and cell.z_min <= Q_local[2] + t * d[2] <= cell.z_max:
-            return True
-    return False
+    return cam.project_straight(cell.to_global(path.Q_out))[0]  # NaN if behind the camera
 
 
 def project_air(P, cam: Camera, cell: Cell) -> np.ndarray:

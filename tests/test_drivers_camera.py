@@ -162,3 +162,25 @@ def test_gphoto2_session_on_a_port_with_nothing_there_fails_clearly():
     backend = Gphoto2Backend(CameraInfo(model="", port="usb:999,999"), name="cam0")
     with pytest.raises(CameraError, match=r"cam0 on usb:999,999: init: gphoto2 error -?\d+"):
         backend.init()
+
+
+def test_the_fake_and_the_real_backend_offer_the_same_interface(world):
+    from drivers.camera import Camera, CameraBackend
+    assert isinstance(SimCameraBackend(world, render=flat()), CameraBackend)
+    pytest.importorskip("gphoto2")
+    assert isinstance(Gphoto2Backend(CameraInfo("", "usb:999,999")), CameraBackend)
+    assert isinstance(TetheredCamera(SimCameraBackend(world, render=flat())), Camera)
+
+
+def test_a_camera_is_chosen_by_port_or_serial():
+    from drivers.camera import choose_camera
+    cams = [CameraInfo("Nikon DSC D7000", "usb:001,005", "6034121"),
+            CameraInfo("Canon EOS 80D", "usb:001,009", "032021001234")]
+    assert choose_camera(cams, "usb:001,009", None).model == "Canon EOS 80D"
+    assert choose_camera(cams, None, "6034121").port == "usb:001,005"
+    with pytest.raises(NoCameraError, match=r"cam2 on serial 999: no camera matches \(found: "
+                                            r"Nikon DSC D7000 on usb:001,005 serial 6034121; "):
+        choose_camera(cams, None, "999", "cam2")
+    with pytest.raises(NoCameraError, match="name one by port or serial"):
+        choose_camera(cams, None, None)
+    assert choose_camera(cams[:1], None, None) == cams[0]

@@ -234,3 +234,8 @@ def test_a_port_that_does_not_exist(tmp_path):
         frame.read()
     with pytest.raises(DeviceConnectionError, match="next attempt in"):
         frame.read()
+
+
+def test_the_engine_implements_the_load_frame_interface(tmp_path):
+    from drivers.loadframe import LoadFrame
+    assert isinstance(SerialLoadFrame(str(tmp_path / "tty"), profile("scpi-style-lf")), LoadFrame)

@@ -251,7 +251,7 @@ def test_a_pulled_rtu_cable_is_a_connection_error_until_replugged():
         rig = Rig(world, sim, link)
         rig.cell.read()
         sim.drop_connections()
-        with pytest.raises((DeviceConnectionError, DeviceTimeout)) as info:
+        with pytest.raises(DeviceConnectionError, match="no such serial port") as info:
             rig.cell.read()
         assert sim.path in str(info.value)
         sim.plug()
@@ -267,7 +267,8 @@ def test_a_server_restart_is_survived(transport):
         rig = Rig(world, sim, link)
         rig.valve.close()
         sim.stop()
-        with pytest.raises((DeviceConnectionError, DeviceTimeout)):
+        # a TCP server that is down refuses the connection; a device on a bus is just silent
+        with pytest.raises(DeviceConnectionError if transport == "tcp" else DeviceTimeout):
             rig.cell.read()
         sim.start()
         assert _eventually(rig.valve.state) is False
@@ -308,3 +309,11 @@ def _closed_port() -> int:
     port = s.getsockname()[1]
     s.close()
     return port
+
+
+def test_each_driver_implements_its_device_interface(rig):
+    from drivers.controllers import PressureController
+    from drivers.stage import RotaryStage
+    from drivers.valve import Valve
+    assert isinstance(rig.cell, PressureController) and isinstance(rig.back, PressureController)
+    assert isinstance(rig.valve, Valve) and isinstance(rig.stage, RotaryStage)

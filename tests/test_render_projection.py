@@ -16,7 +16,9 @@ import pytest
 from tests import fermat
 from tests.fermat import Camera, Cell, Quadric
 
-RNG = np.random.default_rng(20240611)
+
+def _rng(seed=20240611):
+    return np.random.default_rng(seed)  # each test draws its own, whatever runs before it
 
 
 # ----------------------------------------------------------------------------------------------
@@ -45,10 +47,11 @@ def _camera(C=(640.0, 90.0, 40.0), dist=(-0.08, 0.04, 2e-4, -1e-4, 0.01)):
     return Camera(K, np.array(dist, float), R, t, 2464, 1632)
 
 
-def _water_points(cell, n, r_max=40.0):
-    r = r_max * np.sqrt(RNG.uniform(0.05, 1.0, n))
-    phi = RNG.uniform(-1.2, 1.2, n)  # the side facing the camera, roughly
-    z = RNG.uniform(-60, 60, n)
+def _water_points(cell, n, r_max=40.0, seed=1):
+    rng = _rng(seed)
+    r = r_max * np.sqrt(rng.uniform(0.05, 1.0, n))
+    phi = rng.uniform(-1.2, 1.2, n)  # the side facing the camera, roughly
+    z = rng.uniform(-60, 60, n)
     return cell.to_global(np.column_stack([r * np.cos(phi), r * np.sin(phi), z]))
 
 
@@ -105,7 +108,7 @@ def test_fermat_is_a_minimum_of_the_optical_path():
     x = np.array([r_ref * p1, z1, r_ref * p2, z2])
     Pl, Cl = cell.to_local(P), cell.to_local(cam.centre)
     f0 = fermat._opl_terms(x, Pl, Cl, cell, r_ref)[0]
-    for dx in RNG.normal(0, 0.05, (50, 4)):
+    for dx in _rng().normal(0, 0.05, (50, 4)):
         assert fermat._opl_terms(x + dx, Pl, Cl, cell, r_ref)[0] > f0
 
 
@@ -233,8 +236,9 @@ def test_marker_corners_from_edge_lines_on_a_synthetic_marker(distortion):
     K = np.array([[5600.0, 0, 1231.5], [0, 5600.0, 815.5], [0, 0, 1]])
     dist = np.array([-0.12, 0.08, 3e-4, -2e-4, 0.02]) if distortion else np.zeros(5)
     errs_sub, errs_line = [], []
+    rng = _rng(17)
     for k in range(4):
-        rvec = RNG.normal(0, 0.35, 3)
+        rvec = rng.normal(0, 0.35, 3)
         # patch near the image corner where distortion is strongest
         x0, y0, w, h = 1900, 1250, 140, 140
         xy_c = (np.array([x0 + w / 2, y0 + h / 2]) - K[:2, 2]) / np.diag(K)[:2]
@@ -242,7 +246,7 @@ def test_marker_corners_from_edge_lines_on_a_synthetic_marker(distortion):
         R = cv2.Rodrigues(rvec)[0]
         centre_mm = np.array([m_mm / 2 + pad_mm] * 2)
         t = np.array([xy_c[0] * Z, xy_c[1] * Z, Z]) - R[:, :2] @ centre_mm
-        t += RNG.uniform(-0.3, 0.3, 3) * [1, 1, 0]
+        t += rng.uniform(-0.3, 0.3, 3) * [1, 1, 0]
         H = np.column_stack([R[:, 0], R[:, 1], t]) / Z
         img = _dark_light(_render_planar(tex, ppm, H, K, dist, x0, y0, w, h, ss=5))
         img8 = np.round(img).astype(np.uint8)
@@ -265,7 +269,7 @@ def test_marker_corners_from_edge_lines_on_a_synthetic_marker(distortion):
 
 def test_undistort_round_trip():
     cam = _camera()
-    uv = RNG.uniform([0, 0], [cam.width, cam.height], (200, 2))
+    uv = _rng().uniform([0, 0], [cam.width, cam.height], (200, 2))
     xy = fermat.undistort_px(uv, cam.K, cam.dist)
     assert np.max(np.abs(fermat._distort(xy, cam.K, cam.dist) - uv)) < 1e-8
 
@@ -273,7 +277,7 @@ def test_undistort_round_trip():
 # ----------------------------------------------------------------------------------------------
 # Part 3: rendered photos vs the Fermat projection of the truth
 # ----------------------------------------------------------------------------------------------
-CHARUCO_STATIONS = [0, 7]
+CHARUCO_STATIONS = [0, 31]  # camera 0 (z 25 mm) at 3°, camera 1 (z 112 mm) at 108°
 ARUCO_STATIONS = [0]
 REQ_MEDIAN_PX, REQ_P95_PX = 0.1, 0.3  # the requirement for the renderer
 # image-only acceptance of a measurement (see the measurement functions)
@@ -443,6 +447,9 @@ def test_membrane_xcorners_in_the_image_match_fermat(charuco_set):
     print(f"  marker-homography prediction:  {_fmt(s_pred)}")
     mean = (np.array([r[3] for r in rows]) - uv).mean(0)
     print(f"  mean offset (image − Fermat) {mean[0]:+.4f}, {mean[1]:+.4f} px")
+    files = np.array([r[0] for r in rows])
+    for f in sorted(set(files)):
+        print(f"  {f}: edge lines {_fmt(fermat.stats(e_lines[files == f]))}")
     assert counts["kept"] >= 60
     assert s_lines["median"] <= REQ_MEDIAN_PX and s_lines["p95"] <= REQ_P95_PX
 
@@ -458,6 +465,9 @@ def test_control_corners_in_the_image_match_projection(charuco_set):
     print(f"\ncontrol-marker corners, {len(truth['images'])} images, marker counts {counts}")
     print(f"  edge lines (asserted):        {_fmt(s_lines)}")
     print(f"  CORNER_REFINE_SUBPIX (L-bias): {_fmt(s_sub)}")
+    files = np.repeat([r[0] for r in rows], 4)
+    for f in sorted(set(files)):
+        print(f"  {f}: edge lines {_fmt(fermat.stats(e_lines[files == f]))}")
     assert counts["kept"] >= 8
     assert s_lines["median"] <= REQ_MEDIAN_PX and s_lines["p95"] <= REQ_P95_PX
 

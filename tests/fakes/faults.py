@@ -68,9 +68,9 @@ class FaultPlan:
 
 def garble(data: bytes, keep_suffix: bytes = b"") -> bytes:
     """Line noise: every byte of ``data`` (but a trailing ``keep_suffix``) flipped to junk."""
-    body = data[:len(data) - len(keep_suffix)] if keep_suffix and data.endswith(keep_suffix) else data
-    noise = bytes((b ^ 0xA5) | 0x80 for b in body) or b"\xff"
-    return noise + (keep_suffix if body is not data else b"")
+    kept = keep_suffix if keep_suffix and data.endswith(keep_suffix) else b""
+    body = data[:len(data) - len(kept)]
+    return (bytes((b ^ 0xA5) | 0x80 for b in body) or b"\xff") + kept
 
 
 class VirtualSerialPort:

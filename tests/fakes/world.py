@@ -78,7 +78,7 @@ class World:
         self._creep_mm = 0.0             # creep part of the cell's outer-wall expansion
         self._stage_deg = 0.0
         self._stage_target = 0.0
-        self._volume0 = {"cell": 200_000_000.0, "back": 200_000_000.0, "air": 0.0}
+        self._volume0 = {"cell": 200_000.0, "back": 200_000.0, "air": 0.0}   # 200 cm³ controllers
         self._stations = self._make_stations()
         self._wall_lame = lame_ratio(config.cell.outer_radius_mm - config.cell.wall_mm,
                                      config.cell.outer_radius_mm, config.cell.poisson)
@@ -187,6 +187,9 @@ class World:
         with self._lock:
             self.advance()
             self._stage_target = float(angle_deg)
+
+    def stage_target_deg(self) -> float:
+        return self._stage_target
 
     def stage_angle_deg(self) -> float:
         with self._lock:
