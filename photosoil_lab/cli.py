@@ -8,6 +8,8 @@ import sys
 # module path → it must define add_parser(subparsers) and set args.func
 SUBCOMMANDS = (
     "photosoil_lab.cmd_demo",
+    "photosoil_lab.cmd_calibrate",
+    "photosoil_lab.cmd_reconstruct",
     "photosoil_lab.cmd_devices",
 )
 

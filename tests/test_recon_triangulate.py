@@ -1,0 +1,396 @@
+"""Ray tracing through the cell, the forward model back out, and triangulation.
+
+Closed forms first (Snell's sine law, the invariants of a straight tube, the pinhole limit);
+then a synthetic scene with cameras at different ranges (ray distance vs reprojection); then
+rendered photos: X-corners measured in the image (tests/fermat.py's measurement, which shares
+nothing with recon) against this module's projection of the truth, and the 3D points
+triangulated from them against the true points. ``pytest -s`` prints the figures.
+"""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from recon.camera import CameraModel, Pose
+from recon.cell import CellQuadric, tilt_rotation
+from recon.refraction import (RefractiveIndices, pixel_rays, project_points,
+                              project_through_cell, refract, trace_into_water)
+from recon.triangulate import ray_distance_triangulate, refine_through_cell, water_ray_weights
+
+NS = RefractiveIndices(1.000277, 1.491, 1.333)
+DS = Path("/tmp/ds/charuco_q_d6")
+
+
+def _cell(A=-4.0e-4, B=3.0e-3, r=82.6, tilt=(-0.005, 0.0035), wall=9.65):
+    return CellQuadric(A, B, r * r, np.array([0.6, -0.4, 72.0]), tilt_rotation(*tilt), wall)
+
+
+def _camera():
+    return CameraModel(2464, 1632, 5480.0, 5480.0, 1231.5, 815.5, k1=-0.09, k2=0.12,
+                       p1=2e-4, p2=-1.5e-4)
+
+
+def _ring_cameras(n, ranges, heights, target=(0.0, 0.0, 65.0)):
+    poses = []
+    for k in range(n):
+        a = 2 * np.pi * k / n
+        rng_, z = ranges[k % len(ranges)], heights[k % len(heights)]
+        poses.append(Pose.look_at(np.array([rng_ * np.cos(a), rng_ * np.sin(a), z]),
+                                  np.array(target)))
+    return poses
+
+
+def _membrane_points(n, rng, radius=36.0):
+    th = rng.uniform(0, 2 * np.pi, n)
+    z = rng.uniform(5, 130, n)
+    r = radius + 1.5 * np.sin(np.pi * z / 135)
+    return np.column_stack([r * np.cos(th), r * np.sin(th), z])
+
+
+def _sightings(points, poses, camera, cell, min_cos=0.35):
+    """(image, point) pairs where the point faces the camera and projects into the image, with
+    their exact pixels from the forward model."""
+    I, J, UV = [], [], []
+    for i, pose in enumerate(poses):
+        v = pose.centre - points
+        radial = points.copy()
+        radial[:, 2] = 0
+        cos = (v * radial).sum(1) / np.linalg.norm(v, axis=1) / np.linalg.norm(radial, axis=1)
+        sel = np.nonzero(cos > min_cos)[0]
+        uv = project_points(points[sel], camera, pose, cell, NS)
+        inside = np.all(np.isfinite(uv), 1) & (uv[:, 0] > 0) & (uv[:, 0] < camera.width - 1) \
+            & (uv[:, 1] > 0) & (uv[:, 1] < camera.height - 1)
+        I += [i] * int(inside.sum())
+        J += list(sel[inside])
+        UV.append(uv[inside])
+    return np.array(I), np.array(J), np.vstack(UV)
+
+
+def _rays(camera, poses, I, uv):
+    O = np.zeros((len(I), 3))
+    D = np.zeros((len(I), 3))
+    for i in np.unique(I):
+        m = I == i
+        O[m], D[m] = pixel_rays(camera, poses[i], uv[m])
+    return O, D
+
+
+# ----------------------------------------------------------------------------------------------
+# Closed forms
+# ----------------------------------------------------------------------------------------------
+def test_refraction_obeys_the_sine_law_and_flags_total_internal_reflection():
+    rng = np.random.default_rng(1)
+    n = rng.normal(size=(200, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    i = rng.normal(size=(200, 3))
+    i /= np.linalg.norm(i, axis=1, keepdims=True)
+    for n1, n2 in ((1.0, 1.491), (1.491, 1.333), (1.491, 1.0)):
+        r, ok = refract(i, n, n1 / n2)
+        cos_i = np.abs((i * n).sum(1))
+        sin_i = np.sqrt(1 - cos_i ** 2)
+        tir = n1 * sin_i / n2 > 1
+        assert np.array_equal(~ok, tir)
+        sin_r = np.linalg.norm(np.cross(r[ok], n[ok]), axis=1)
+        assert np.allclose(n1 * sin_i[ok], n2 * sin_r, atol=1e-12)
+        # coplanar with incident and normal, and on the far side of the interface
+        assert np.allclose((np.cross(i[ok], n[ok]) * r[ok]).sum(1), 0, atol=1e-12)
+        assert np.all(np.sign((r[ok] * n[ok]).sum(1)) == np.sign((i[ok] * n[ok]).sum(1)))
+
+
+def test_straight_tube_conserves_axial_direction_and_angular_momentum():
+    # a straight tube (A = B = 0) is invariant under shifts along and turns about its axis, so
+    # n·d_axial and n·(x × d)_axial are the same in air and in water (Bouguer's invariant)
+    cell = _cell(A=0.0, B=0.0)
+    rng = np.random.default_rng(2)
+    C = np.array([650.0, -80.0, 120.0])
+    target = np.column_stack([rng.uniform(-60, 60, 300), rng.uniform(-60, 60, 300),
+                              rng.uniform(0, 150, 300)])
+    d = target - C
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    q, w, ok = trace_into_water(C, d, cell, *NS)
+    assert ok.sum() > 250
+    a = cell.axis
+    # moments about the axis line through the cell's centre
+    L_air = NS.n_air * (np.cross(C - cell.centre, d[ok]) @ a)
+    L_w = NS.n_water * (np.cross(q[ok] - cell.centre, w[ok]) @ a)
+    assert np.allclose(NS.n_air * d[ok] @ a, NS.n_water * w[ok] @ a, atol=1e-12)
+    assert np.allclose(L_air, L_w, atol=1e-9)
+    r_in = np.linalg.norm(np.cross(q[ok] - cell.centre, a), axis=1)
+    assert np.allclose(r_in, np.sqrt(cell.inner().C), atol=1e-9)
+
+
+def test_with_unit_indices_the_forward_model_is_the_pinhole():
+    cell = _cell()
+    cam = _camera()
+    pose = _ring_cameras(1, [650.0], [40.0])[0]
+    P = _membrane_points(200, np.random.default_rng(3))
+    uv = project_points(P, cam, pose, cell, (1.0, 1.0, 1.0))
+    ok = np.all(np.isfinite(uv), 1)
+    assert ok.sum() == len(P)  # every point inside reaches the camera (no occlusion model)
+    assert np.allclose(uv, pose.project(cam, P), atol=1e-6)
+
+
+def test_forward_model_inverts_the_backward_trace():
+    cell = _cell()
+    cam = _camera()
+    poses = _ring_cameras(3, [600.0, 900.0], [40.0, 120.0])
+    P = _membrane_points(300, np.random.default_rng(4))
+    for pose in poses:
+        res = project_through_cell(P, pose.centre, cell, NS, with_jacobian=True)
+        q, w, ok = trace_into_water(pose.centre, res.dirs_air, cell, *NS)
+        v = P - q
+        miss = np.linalg.norm(v - (v * w).sum(1, keepdims=True) * w, axis=1)
+        assert np.all(res.valid == ok) and res.valid.mean() > 0.9
+        assert np.nanmax(miss) < 1e-8
+        # the analytic direction Jacobian against central differences
+        h = 1e-4
+        for k in range(3):
+            Pp, Pm = P.copy(), P.copy()
+            Pp[:, k] += h
+            Pm[:, k] -= h
+            num = (project_through_cell(Pp, pose.centre, cell, NS).dirs_air
+                   - project_through_cell(Pm, pose.centre, cell, NS).dirs_air) / (2 * h)
+            assert np.nanmax(np.abs(num - res.ddir_dpoint[:, :, k])) < 1e-8
+
+
+# ----------------------------------------------------------------------------------------------
+# Triangulation on a synthetic scene
+# ----------------------------------------------------------------------------------------------
+def test_ray_distance_is_exact_on_exact_rays_and_refuses_too_few():
+    rng = np.random.default_rng(6)
+    P = rng.normal(size=(5, 3)) * 50
+    idx = np.array([0, 0, 0, 1, 1, 1, 1, 2, 2, 3, 3, 3])
+    C = rng.normal(size=(len(idx), 3)) * 500
+    d = P[idx] - C
+    u = np.array([0.6, 0.0, 0.8])
+    C[9:] = P[3] - np.array([300.0, 500.0, 700.0])[:, None] * u  # point 3: three parallel rays
+    d[9:] = u
+    res = ray_distance_triangulate(C, d, idx, 5)
+    assert np.allclose(res.points[:2], P[:2], atol=1e-9)
+    assert np.all(res.rms_ray_distance[:2] < 1e-9)
+    assert np.all(np.isnan(res.points[2:])) and list(res.n_rays) == [3, 4, 2, 3, 0]
+    assert "2 usable ray(s), need 3" in res.reason[2]
+    assert "parallel" in res.reason[3]
+    assert "0 usable" in res.reason[4]
+
+
+def _scene(seed=7, n_points=400, ranges=(450.0, 1100.0)):
+    cell = _cell()
+    cam = _camera()
+    poses = _ring_cameras(16, list(ranges), [30.0, 110.0, 70.0])
+    P = _membrane_points(n_points, np.random.default_rng(seed))
+    I, J, uv = _sightings(P, poses, cam, cell)
+    return cell, cam, poses, P, I, J, uv
+
+
+@pytest.mark.parametrize("noise_px", [0.05, 0.1])
+def test_refinement_beats_ray_distance_with_cameras_at_different_ranges(noise_px):
+    cell, cam, poses, P, I, J, uv0 = _scene()
+    rng = np.random.default_rng(8)
+    errs = {}
+    scatter = []
+    for rep in range(3):
+        uv = uv0 + rng.normal(0, noise_px, uv0.shape)
+        O, D = _rays(cam, poses, I, uv)
+        q, w, ok = trace_into_water(O, D, cell, *NS)
+        rt = ray_distance_triangulate(q, w, J, len(P))
+        pr = project_through_cell(rt.points[J], O, cell, NS)
+        wt = water_ray_weights(O, pr.outer_points, pr.inner_points, rt.points[J], NS)
+        rtw = ray_distance_triangulate(q, w, J, len(P), weights=wt)
+        ref = refine_through_cell(rt.points, I, J, uv, cam, poses, cell, NS)
+        for name, X in (("ray distance", rt.points), ("weighted ray distance", rtw.points),
+                        ("refined", ref.points)):
+            errs.setdefault(name, []).append(X - P)
+        scatter.append(ref.sigma)
+    rms = {k: float(np.sqrt(np.nanmean(np.sum(np.concatenate(v) ** 2, 1)))) for k, v in errs.items()}
+    predicted = float(np.sqrt(np.nanmean(np.sum(np.concatenate(scatter) ** 2, 1))))
+    print(f"\nsynthetic, {len(P)} points, {len(I) / len(P):.1f} rays/point, cameras at 450 and "
+          f"1100 mm, {noise_px} px noise: 3D RMS error " +
+          ", ".join(f"{k} {v * 1e3:.2f} µm" for k, v in rms.items()) +
+          f"; refined predicted σ {predicted * 1e3:.2f} µm; "
+          f"posterior σ_px {ref.report['sigma_px_posterior']:.3f}")
+    assert rms["refined"] < rms["ray distance"]
+    assert rms["refined"] <= rms["weighted ray distance"] * 1.01
+    assert 0.5 < predicted / rms["refined"] < 2.0
+    assert ref.report["sigma_px_posterior"] == pytest.approx(noise_px, rel=0.1)
+    assert ref.report["converged"]
+
+
+def test_refinement_with_the_cell_recovers_a_wrong_cell_radius():
+    cell, cam, poses, P, I, J, uv0 = _scene(n_points=300)
+    uv = uv0 + np.random.default_rng(9).normal(0, 0.05, uv0.shape)
+    z_ref = float(cell.centre[2])
+    p_true = cell.params(z_ref)
+    p_wrong = p_true + np.array([0, 0, 2 * np.sqrt(cell.C) * 0.15, 0.05, -0.05, 0, 0])
+    wrong = cell.with_params(p_wrong, z_ref)
+    O, D = _rays(cam, poses, I, uv)
+    q, w, _ = trace_into_water(O, D, wrong, *NS)
+    rt = ray_distance_triangulate(q, w, J, len(P))
+    fixed = refine_through_cell(rt.points, I, J, uv, cam, poses, wrong, NS)
+    # a loose prior (the sticker fit would give ~µm): 0.5 mm in radius, 0.5 mm in centre
+    sig = np.array([1e-4, 1e-2, 2 * np.sqrt(cell.C) * 0.5, 0.5, 0.5, 1e-3, 1e-3])
+    joint = refine_through_cell(rt.points, I, J, uv, cam, poses, wrong, NS, fit_cell=True,
+                                cell_prior=(p_wrong, np.diag(sig ** 2)), max_iterations=15)
+    e_fixed = np.sqrt(np.nanmean(np.sum((fixed.points - P) ** 2, 1)))
+    e_joint = np.sqrt(np.nanmean(np.sum((joint.points - P) ** 2, 1)))
+    dr = np.sqrt(joint.cell.C) - np.sqrt(cell.C)
+    print(f"\nwrong cell (+0.15 mm radius, 0.07 mm off centre): refined with it {e_fixed * 1e3:.1f} "
+          f"µm RMS, {fixed.report['rms_px']:.3f} px; jointly with the cell {e_joint * 1e3:.1f} µm, "
+          f"{joint.report['rms_px']:.3f} px; radius error {dr * 1e3:.1f} µm, centre error "
+          f"{np.round((joint.cell.params(z_ref) - p_true)[3:5] * 1e3, 1)} µm")
+    assert e_joint < 0.5 * e_fixed
+    assert abs(dr) < 0.03
+
+
+def test_timing_for_2000_points_by_8_rays():
+    cell = _cell()
+    cam = _camera()
+    poses = _ring_cameras(24, [650.0, 720.0], [30.0, 110.0])
+    rng = np.random.default_rng(10)
+    P = _membrane_points(2600, rng)
+    I, J, uv0 = _sightings(P, poses, cam, cell, min_cos=0.5)
+    # keep 8 sightings per point
+    keep = np.zeros(len(J), bool)
+    for p in range(len(P)):
+        k = np.nonzero(J == p)[0]
+        keep[k[:8]] = True
+    I, J, uv0 = I[keep], J[keep], uv0[keep]
+    used = np.unique(J)
+    J = np.searchsorted(used, J)
+    P = P[used]
+    uv = uv0 + rng.normal(0, 0.1, uv0.shape)
+    t0 = time.perf_counter()
+    O, D = _rays(cam, poses, I, uv)
+    q, w, _ = trace_into_water(O, D, cell, *NS)
+    rt = ray_distance_triangulate(q, w, J, len(P))
+    t1 = time.perf_counter()
+    ref = refine_through_cell(rt.points, I, J, uv, cam, poses, cell, NS)
+    t2 = time.perf_counter()
+    print(f"\n{len(P)} points, {len(I)} sightings ({len(I) / len(P):.1f} per point): trace + "
+          f"ray distance {t1 - t0:.3f} s, refinement {t2 - t1:.3f} s "
+          f"({ref.report['iterations']} iterations)")
+    assert np.isfinite(ref.points).all()
+    assert t2 - t0 < 10.0  # generous: a busy 2-core machine
+
+
+# ----------------------------------------------------------------------------------------------
+# Rendered photos: the image against this forward model, and triangulation against the truth
+# ----------------------------------------------------------------------------------------------
+STATIONS_DS = [0, 1, 2, 24, 25, 26]
+STATIONS_RENDER = [0, 1, 24, 25]
+
+
+@pytest.fixture(scope="module")
+def rendered(tmp_path_factory):
+    if (DS / "truth.json").exists():
+        truth = json.loads((DS / "truth.json").read_text())
+        images = [im for im in truth["images"] if im["station"] in STATIONS_DS]
+        return truth, DS, images
+    from tests.fakes.render import render_photo_set
+    from tests.fakes.world import default_world
+    out = tmp_path_factory.mktemp("render_q")
+    truth = json.loads(render_photo_set(default_world(), out, scale=0.25,
+                                        stations=STATIONS_RENDER).read_text())
+    return truth, out, truth["images"]
+
+
+def _truth_cell(truth, paper_inner=False):
+    c = truth["cell"]
+    o = c["outer"]
+    wall = np.sqrt(o["C"]) - np.sqrt(c["inner"]["C"])
+    inner = None if paper_inner else tuple(c["inner"][k] for k in "ABC")
+    return CellQuadric(o["A"], o["B"], o["C"], np.array(c["origin"]), np.array(c["R"]), wall,
+                       inner_abc=inner), RefractiveIndices(c["n_air"], c["n_acrylic"],
+                                                           c["n_water"])
+
+
+def _measure_xcorners(truth, folder, images):
+    """(image index, corner id, pixel) of X-corners found from each image alone."""
+    from tests import fermat
+    lay = truth["layout"]
+    ch = lay["charuco"]
+    geom = fermat.charuco_geometry(ch["squares_x"], ch["squares_y"], ch["square_mm"],
+                                   ch["marker_mm"], ch["first_id"], lay["dictionary"])
+    sheet = set(int(i) for i in geom.marker_ids)
+    det = fermat.aruco_detector(lay["dictionary"])
+    rows = []
+    for k, im in enumerate(images):
+        img = cv2.imread(str(Path(folder) / im["file"]), cv2.IMREAD_UNCHANGED)
+        found = fermat.detect_markers(img, det)
+        foreign = [c for i, c in found.items() if i not in sheet]  # cell stickers in front
+        for cid, pred in fermat.predict_xcorners(geom, {i: c for i, c in found.items()
+                                                        if i in sheet}).items():
+            if pred.scale[0] / pred.scale[1] < 0.5:
+                continue  # foreshortened
+            reach = 0.7 * geom.square_mm * pred.scale[1]
+            if any(cv2.pointPolygonTest((q.mean(0) + 1.4 * (q - q.mean(0))).astype(np.float32),
+                                        (float(pred.uv[0]), float(pred.uv[1])), True) > -reach
+                   for q in foreign):
+                continue
+            p = fermat.refine_xcorner_lines(img, geom, cid, pred)
+            if np.all(np.isfinite(p)):
+                rows.append((k, cid, p))
+    return rows
+
+
+@pytest.fixture(scope="module")
+def measured(rendered):
+    truth, folder, images = rendered
+    rows = _measure_xcorners(truth, folder, images)
+    cam = CameraModel(**truth["camera"])
+    poses = [Pose(np.array(im["R"]), np.array(im["t"])) for im in images]
+    I = np.array([r[0] for r in rows])
+    cid = np.array([r[1] for r in rows])
+    uv = np.array([r[2] for r in rows])
+    ids = np.unique(cid)
+    P = np.array([truth["targets"][f"corner:{i}"]["point"] for i in ids], float)
+    return truth, cam, poses, I, np.searchsorted(ids, cid), uv, P
+
+
+@pytest.mark.timeout(600)
+def test_forward_model_lands_where_the_renderer_put_the_corners(measured):
+    truth, cam, poses, I, J, uv, P = measured
+    out = {}
+    for name, paper in (("true inner wall", False), ("paper's Eq. 21 inner wall", True)):
+        cell, ns = _truth_cell(truth, paper)
+        pred = np.full_like(uv, np.nan)
+        for i in np.unique(I):
+            m = I == i
+            pred[m] = project_points(P[J[m]], cam, poses[i], cell, ns)
+        e = np.linalg.norm(pred - uv, axis=1)
+        out[name] = e
+        mean = np.nanmean(pred - uv, 0)
+        print(f"\n{name}: {len(uv)} X-corners in {len(poses)} images, image − model: median "
+              f"{np.median(e):.4f} p95 {np.percentile(e, 95):.4f} max {e.max():.4f} px; mean "
+              f"offset ({mean[0]:+.4f}, {mean[1]:+.4f}) px")
+    e = out["true inner wall"]
+    assert len(e) >= 60 and np.all(np.isfinite(e))
+    assert np.median(e) < 0.06 and np.percentile(e, 95) < 0.2
+
+
+@pytest.mark.timeout(600)
+def test_triangulating_measured_corners_with_true_poses_and_cell(measured):
+    truth, cam, poses, I, J, uv, P = measured
+    cell, ns = _truth_cell(truth)
+    O, D = _rays(cam, poses, I, uv)
+    q, w, _ = trace_into_water(O, D, cell, *ns)
+    rt = ray_distance_triangulate(q, w, J, len(P))
+    ref = refine_through_cell(rt.points, I, J, uv, cam, poses, cell, ns, huber_px=0.3)
+    ok = np.isfinite(rt.points[:, 0])
+    e_rd = np.linalg.norm(rt.points[ok] - P[ok], axis=1)
+    e_rf = np.linalg.norm(ref.points[ok] - P[ok], axis=1)
+    pred = np.sqrt(np.mean(np.sum(ref.sigma[ok] ** 2, 1)))
+    print(f"\nmeasured X-corners, {len(poses)} images, {ok.sum()} of {len(P)} corners seen ≥ 3 "
+          f"times ({np.mean(np.bincount(J)[ok]):.1f} rays each): 3D RMS error ray distance "
+          f"{np.sqrt(np.mean(e_rd ** 2)) * 1e3:.1f} µm, refined {np.sqrt(np.mean(e_rf ** 2)) * 1e3:.1f}"
+          f" µm (predicted {pred * 1e3:.1f} µm, posterior σ "
+          f"{ref.report['sigma_px_posterior']:.3f} px); unresolved: "
+          f"{sorted(set(r for r in ref.reason if r))}")
+    assert ok.sum() >= 20
+    assert np.sqrt(np.mean(e_rf ** 2)) < 0.05
+    assert all(ref.reason[p] for p in np.nonzero(~ok)[0])
