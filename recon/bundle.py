@@ -211,14 +211,14 @@ class _Problem:
     def normal_equations(self, r, Jp, Jx, w):
         """Blocks of JᵀWJ and JᵀWr: U (n,6,6), W per free observation (6,3), V (m,3,3), gradients."""
         n, m, f = self.n_img, self.n_free, self.free
-        wJp = Jp * w[:, None, None]
+        wJp = Jp * w[:, :, None]           # w (N, 2): a weight per image coordinate
         Jflat, wJflat, rflat = Jp.reshape(-1, 6), wJp.reshape(-1, 6), r.reshape(-1)
         U, gp = np.zeros((n, 6, 6)), np.zeros((n, 6))
         ends = np.append(self.img_starts[1:], len(r))
         for i, (a, b) in enumerate(zip(2 * self.img_starts, 2 * ends)):
             U[i] = wJflat[a:b].T @ Jflat[a:b]
             gp[i] = wJflat[a:b].T @ rflat[a:b]
-        wJx = Jx * w[f, None, None]
+        wJx = Jx * w[f, :, None]
         Wb = _outer_sum(wJp[f], Jx)
         V = _sum_by(_outer_sum(wJx, Jx), self.pt_order, self.pt_starts, m)
         gx = _sum_by(np.einsum("nki,nk->ni", wJx, r[f]), self.pt_order, self.pt_starts, m)
@@ -240,14 +240,16 @@ class _Problem:
         return S
 
 
-def _solve(prob: _Problem, R, t, X, loss, f_scale, max_iter=40):
-    """Robust Levenberg–Marquardt with the points Schur-eliminated."""
+def _solve(prob: _Problem, R, t, X, loss, f_scale, q=None, max_iter=40):
+    """Robust Levenberg–Marquardt with the points Schur-eliminated; ``q`` (N, 2) relative weights
+    (1/variance, ~1) of the image coordinates, the loss acting on the weighted residuals."""
     n, m = prob.n_img, prob.n_free
     fi, fp = prob.fi, prob.fp
+    q = np.ones((len(prob.img), 2)) if q is None else q
 
     def cost_of(r):
-        rho, drho = _robust(loss, np.einsum("ij,ij->i", r, r) / f_scale ** 2)
-        return 0.5 * f_scale ** 2 * rho.sum(), drho
+        rho, drho = _robust(loss, np.einsum("ij,ij->i", q, r * r) / f_scale ** 2)
+        return 0.5 * f_scale ** 2 * rho.sum(), q * drho[:, None]
 
     r, Jp, Jx = prob.residuals(R, t, X, jacobian=True)
     cost, w = cost_of(r)
@@ -280,8 +282,10 @@ def _solve(prob: _Problem, R, t, X, loss, f_scale, max_iter=40):
         lam = max(lam / 10.0, 1e-9)
         r, Jp, Jx = prob.residuals(R, t, X, jacobian=True)
         cost, w = cost_of(r)
-        step = max(np.abs(dp).max(initial=0.0), np.abs(dx).max(initial=0.0))
-        if rel < 1e-10 or step < 1e-9:
+        # converged: steps far below the accuracy sought (1e-5 mm; 1e-8 rad ≈ 1e-5 mm at 1 m)
+        small = (np.abs(dp[:, :3]).max(initial=0.0) < 1e-8 and np.abs(dp[:, 3:]).max(initial=0.0) < 1e-5
+                 and np.abs(dx).max(initial=0.0) < 1e-5)
+        if rel < 1e-9 or small:
             break
     return R, t, X, r, Jp, Jx, w
 
@@ -317,7 +321,8 @@ def _pnp(camera: CameraModel, obj, uv, threshold_px):
 def adjust(camera: CameraModel, detections: list[ImageDetections], layout: TargetLayout,
            cell: CellNominal, cell_surface: CellCrossing | None = None, loss: str = "soft_l1",
            f_scale_px: float = 0.5, min_control_markers: int = 4, max_image_rms_px: float = 2.0,
-           outlier_sigma: float = 6.0, margin_mm: float = 3.0) -> BundleResult:
+           outlier_sigma: float = 6.0, margin_mm: float = 3.0,
+           per_marker_variance: bool = True) -> BundleResult:
     """Orient every image and measure the cell stickers' corners against the control targets.
 
     ``detections[i]`` is image i (poses, ``dropped`` and the per-image dicts are keyed by that
@@ -503,23 +508,39 @@ def adjust(camera: CameraModel, detections: list[ImageDetections], layout: Targe
         e = np.linalg.norm(r, axis=1)
         sigma_robust = np.median(e) / np.sqrt(2 * np.log(2.0))    # Rayleigh median → σ
         bad = e > max(outlier_sigma * sigma_robust, 1.0)
+        # judge each image on its inliers: a few gross outliers are rejected, not the image
         cnt = np.bincount(prob.img, minlength=len(imgs))
-        img_rms = np.sqrt(np.bincount(prob.img, e * e, len(imgs)) / np.maximum(cnt, 1))
-        diverged = imgs[img_rms > max_image_rms_px]
-        if not bad.any() and not len(diverged):
+        n_bad = np.bincount(prob.img, bad, len(imgs))
+        good_sq = np.bincount(prob.img, np.where(bad, 0.0, e * e), len(imgs))
+        img_rms = np.sqrt(good_sq / np.maximum(cnt - n_bad, 1))
+        diverged = (img_rms > max_image_rms_px) | (n_bad > 0.5 * cnt)
+        if not bad.any() and not diverged.any():
             break
         if round_ == max_rounds - 1:
             warnings.append(f"bundle: outlier rejection did not settle in {max_rounds} rounds")
             break
-        for i in diverged:
-            dropped[int(i)] = (f"diverged: reprojection RMS {img_rms[img_map[i]]:.2f} px > "
-                               f"{max_image_rms_px} px")
-            poses[i] = None
+        for k in np.flatnonzero(diverged):
+            dropped[int(imgs[k])] = (f"diverged: reprojection RMS {img_rms[k]:.2f} px over "
+                                     f"{cnt[k] - n_bad[k]} inliers, {n_bad[k]} of {cnt[k]} "
+                                     f"observations are outliers (limit {max_image_rms_px} px)")
+            poses[imgs[k]] = None
         n_outliers += int(bad.sum())
         use[np.flatnonzero(use)[bad]] = False
     if n_outliers:
         warnings.append(f"outliers: {n_outliers} in-air observation(s) rejected "
                         f"(> {outlier_sigma} σ and > 1 px)")
+    # detection noise differs between markers (size, background, foreshortening): estimate a
+    # variance per marker from its own residuals and weight by it, so that the covariance
+    # describes each tie point by the scatter of its own observations
+    tie_of = tie_used[prob.pt.clip(0)] if len(tie_used) else np.zeros(len(prob.pt), int)
+    marker = np.where(prob.pt < 0, (-prob.pt - 1) // 4, len(ctrl_ids) + tie_of // 4)
+    n_params = 3.0 * np.bincount(len(ctrl_ids) + tie_used // 4, minlength=len(ctrl_ids) + len(sticker_ids))
+    q = np.ones((len(r), 2))
+    for _ in range(2 if per_marker_variance else 0):
+        q = _marker_weights(r, w / q, marker, n_params)      # w / q: the loss's own weights
+        R, t, X, r, Jp, Jx, w = _solve(prob, R, t, X, loss, f_scale_px, q=q)
+    for k, i in enumerate(imgs):
+        poses[i] = Pose(R=R[k], t=t[k])
     sigma_sq, pose_sigma, tie_points, tie_sigma = _covariance(
         prob, R, t, X, r, Jp, Jx, w, imgs, [tie_keys[j] for j in tie_used])
     seen = {tie_keys[j][0] for j in np.unique(pt[~is_ctrl])}
@@ -537,6 +558,23 @@ def adjust(camera: CameraModel, detections: list[ImageDetections], layout: Targe
         rms_px=float(np.sqrt(e2.mean())), n_observations=int(len(r)),
         excluded_refracted=int((refracted & oriented[img]).sum()), warnings=tuple(warnings),
         pose_sigma=pose_sigma, sigma0_px=float(np.sqrt(sigma_sq)))
+
+
+def _marker_weights(r, w, marker, n_params, prior_dof: float = 8.0) -> np.ndarray:
+    """Relative weights σ²/σ_marker,k² (N, 2) from each marker's robustly weighted residuals in
+    each image coordinate k (detection noise is often anisotropic: u ≠ v); a marker's redundancy
+    per coordinate is its observation count less half its ``n_params`` (3 per tie point); its
+    variances are shrunk towards the common one with ``prior_dof`` degrees of freedom."""
+    n_g = len(n_params)
+    red = np.maximum(np.bincount(marker, minlength=n_g) - 0.5 * n_params, 0.0)
+    e2 = w * r * r
+    s_ref = e2.sum() / max(2.0 * red.sum(), 1.0)
+    q = np.empty_like(r)
+    for k in range(2):
+        s_k = e2[:, k].sum() / max(red.sum(), 1.0)
+        var = (np.bincount(marker, e2[:, k], n_g) + prior_dof * s_k) / (red + prior_dof)
+        q[:, k] = s_ref / var[marker]
+    return q
 
 
 def _wall_guess(poses, rays_img, rays_pt, norm_xy, cell: CellNominal, m):
@@ -570,7 +608,7 @@ def _covariance(prob: _Problem, R, t, X, r, Jp, Jx, w, imgs, keys):
     U, Wb, V, _, _ = prob.normal_equations(r, Jp, Jx, w)
     n, m = prob.n_img, prob.n_free
     dof = 2 * len(r) - 6 * n - 3 * m
-    sigma_sq = float(np.sum(w * np.einsum("ij,ij->i", r, r)) / max(dof, 1))
+    sigma_sq = float(np.sum(w * r * r) / max(dof, 1))
     Vinv = np.linalg.inv(V) if m else np.zeros((0, 3, 3))
     S = prob.schur(U, Wb, Vinv)
     L = cholesky(S, lower=True)

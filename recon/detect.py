@@ -35,8 +35,11 @@ from recon.targets import TargetLayout
 
 DETECT_MAX_SIDE_PX = 2600    # images with a longer side are detected at half size, refined at full
 HW_MIN, HW_MAX = 1, 6        # half-width (px) of the windows across an edge
+XC_NARROW_PX = 4.0           # X-corners with less white margin (px) get 1-px windows: only
+                             # trusted where seen nearly square-on
 EDGE_FIT_MAX_RMS_PX = 0.25   # an edge whose fit residual is worse is occluded or not an edge
 FOLD_F = 10.0                # F statistic above which an X-corner's edge is fitted as folded
+STEP_SIGMAS, STEP_MIN_PX = 5.0, 0.05   # a half-edge missing its X-corner by more is a step
 REACH = 0.65                 # X-corner edges are sampled out to this fraction of a square
 
 
@@ -292,7 +295,8 @@ def _fit_curves(p, grp, n_grp, origin, t_hat, n_hat, scale, kind, split=None, mi
                 n_iter=3):
     """Robust per-group least-squares edge curves of the given ``kind`` (G,) (3.5-sigma MAD
     clipping). Quadratic kinds fall back to lines on groups (or sides) with few points.
-    Returns (_Curves, rms (G,), rss (G,), kept count (G,), good (G,))."""
+    Returns (_Curves, rms (G,), rss (G,), kept count (G,), good (G,), coefficient covariance
+    (G, 5, 5))."""
     split = np.zeros(n_grp) if split is None else split
     q = p - origin[grp]
     u = np.einsum("ij,ij->i", q, t_hat[grp]) / scale[grp] - split[grp]
@@ -320,6 +324,8 @@ def _fit_curves(p, grp, n_grp, origin, t_hat, n_hat, scale, kind, split=None, mi
         weak = cnt < np.maximum(cols.sum(1) + 1, min_pts)
         A[weak] = np.eye(5)
         b[weak] = 0.0
+        # a whisker of ridge keeps degenerate groups (points all on one side) solvable
+        A = A + np.eye(5) * (1e-9 * (np.einsum("gii->g", A) + 1.0))[:, None, None]
         coef = np.linalg.solve(A, b[..., None])[..., 0]
         r = n - np.einsum("ij,ij->i", phi, coef[grp])
         if it == n_iter:
@@ -338,7 +344,9 @@ def _fit_curves(p, grp, n_grp, origin, t_hat, n_hat, scale, kind, split=None, mi
     rss = np.bincount(grp, w * r * r, n_grp)
     rms = np.sqrt(rss / np.maximum(cnt, 1.0))
     good = (cnt >= min_pts) & (cnt >= 0.6 * total) & (rms <= EDGE_FIT_MAX_RMS_PX) & ~weak
-    return _Curves(origin, t_hat, n_hat, scale, split, coef), rms, rss, cnt, good
+    dof = np.maximum(cnt - cols.sum(1), 1.0)
+    cov = np.linalg.inv(A) * (rss / dof)[:, None, None] * cols[:, :, None] * cols[:, None, :]
+    return _Curves(origin, t_hat, n_hat, scale, split, coef), rms, rss, cnt, good, cov
 
 
 def _intersect(p0, c1: _Curves, c2: _Curves, n_iter=12):
@@ -407,7 +415,7 @@ def refine_marker_corners(img: np.ndarray, corners: np.ndarray, bits: int,
     origin = 0.5 * (a + b)
     scale = 0.5 * length
     g = seg[ok]
-    curves, _, _, _, good = _fit_curves(pts[ok], g, 4 * M, origin, t_hat, n_hat, scale,
+    curves, _, _, _, good, _ = _fit_curves(pts[ok], g, 4 * M, origin, t_hat, n_hat, scale,
                                         np.full(4 * M, QUAD))
     p = _intersect(a, curves.take(prev), curves)
     p[~(good[prev] & good)] = np.nan
@@ -490,29 +498,37 @@ def refine_charuco_corners(img: np.ndarray, board: _Board, markers: dict[int, np
         if k is not None:
             have[k] = True
             det[k] = c
-    cand = np.nonzero(have[board.diagonal].all(1))[0]
+    n_have = have[board.diagonal].sum(1)
+    cand = np.nonzero(n_have > 0)[0]
     if len(cand) == 0:
         return np.zeros(0, int), np.zeros((0, 2)), CornerStats(0, 0, 0)
-    ia, ib = board.diagonal[cand, 0], board.diagonal[cand, 1]
-    src = np.concatenate([board.marker_mm[ia], board.marker_mm[ib]], 1)
-    dst = np.concatenate([det[ia], det[ib]], 1)
-    Hm = _homographies(src, dst)
     cmm = board.corners_mm[cand]
+    ia, ib = board.diagonal[cand, 0], board.diagonal[cand, 1]
+    # each marker alone, and (where both are seen) the pair, predict the corner
+    Ha = _homographies(board.marker_mm[ia], np.where(have[ia][:, None, None], det[ia], 0.0))
+    Hb = _homographies(board.marker_mm[ib], np.where(have[ib][:, None, None], det[ib], 0.0))
+    pair = n_have[cand] == 2
+    Hm = np.where(have[ia][:, None, None], Ha, Hb)
+    if pair.any():
+        src = np.concatenate([board.marker_mm[ia[pair]], board.marker_mm[ib[pair]]], 1)
+        Hm[pair] = _homographies(src, np.concatenate([det[ia[pair]], det[ib[pair]]], 1))
     p0 = _apply(Hm, cmm)
     J = _jacobian(Hm, cmm)
     sv = np.linalg.svd(J, compute_uv=False)            # px per mm, (K, 2) descending
-    # each marker alone must predict the corner where the pair does
-    Ha = _homographies(board.marker_mm[ia], det[ia])
-    Hb = _homographies(board.marker_mm[ib], det[ib])
     pa, pb = _apply(Ha, cmm), _apply(Hb, cmm)
+    disagree = np.where(pair, np.maximum(np.linalg.norm(pa - p0, axis=1),
+                                         np.linalg.norm(pb - p0, axis=1)), 0.0)
     s, mk = board.square_mm, board.marker_size_mm
     margin_px = 0.5 * (s - mk) * sv[:, 1]
-    disagree = np.maximum(np.linalg.norm(pa - p0, axis=1), np.linalg.norm(pb - p0, axis=1))
-    reliable = ((margin_px >= HW_MIN + 1.5) & (sv[:, 1] >= 0.25 * sv[:, 0])
+    # one-pixel windows only where the corner is seen nearly square-on (low resolution)
+    narrow = margin_px < XC_NARROW_PX
+    reliable = ((margin_px >= HW_MIN + 2.0)
+                & (sv[:, 1] >= np.where(narrow, 0.75, 0.25) * sv[:, 0])
                 & (disagree <= 0.15 * s * sv[:, 1]) & np.isfinite(p0).all(1))
     n_unreliable = int((~reliable).sum())
     cand, Hm, p0, J, sv, margin_px = (x[reliable] for x in (cand, Hm, p0, J, sv, margin_px))
     cmm = board.corners_mm[cand]
+    n_pair = int(pair[reliable].sum())
     K = len(cand)
     if K == 0:
         return np.zeros(0, int), np.zeros((0, 2)), CornerStats(len(reliable), n_unreliable, 0)
@@ -545,12 +561,12 @@ def refine_charuco_corners(img: np.ndarray, board: _Board, markers: dict[int, np
     origin = np.repeat(p0, 2, 0)
     scale = 0.5 * length
     pk, gk = pts[ok], seg[ok] // 2
-    smooth, _, rss_s, cnt, good_s = _fit_curves(pk, gk, 2 * K, origin, t_hat, n_hat, scale,
+    smooth, _, rss_s, cnt, good_s, _ = _fit_curves(pk, gk, 2 * K, origin, t_hat, n_hat, scale,
                                                 np.full(2 * K, QUAD))
     p = _intersect(p0, smooth.take(slice(0, None, 2)), smooth.take(slice(1, None, 2)))
     q = np.where(np.isfinite(p), p, p0)
     split = np.einsum("ij,ij->i", np.repeat(q, 2, 0) - origin, t_hat) / scale
-    kinked, _, rss_k, _, good_k = _fit_curves(pk, gk, 2 * K, origin, t_hat, n_hat, scale,
+    kinked, _, rss_k, _, good_k, _ = _fit_curves(pk, gk, 2 * K, origin, t_hat, n_hat, scale,
                                               np.full(2 * K, KINKED_QUAD), split)
     # F-test for the two (or four) extra parameters of the fold
     f_stat = (rss_s - rss_k) / 2.0 / np.maximum(rss_k / np.maximum(cnt - 5, 1), 1e-12)
@@ -566,6 +582,19 @@ def refine_charuco_corners(img: np.ndarray, board: _Board, markers: dict[int, np
     fine = good[0::2] & good[1::2] & (half_cnt >= 3).all((1, 2)) & np.isfinite(p).all(1)
     fine &= np.linalg.norm(p - p0, axis=1) <= np.maximum(2.0, 0.1 * s * sv[:, 1])
     folded = int((use_k.reshape(K, 2).any(1) & fine).sum())
+    # each half-edge on its own must pass through the corner: a step in an edge right next to
+    # the corner (a shear band) is invisible to the whole-edge fits above
+    ht, hn, hl = _frame(a, b)
+    halves, _, _, _, good_h, cov_h = _fit_curves(pts[ok], seg[ok], 4 * K, a, ht, hn, hl,
+                                                 np.full(4 * K, QUAD))
+    pq = np.where(np.isfinite(p), p, p0)
+    f_h, _ = halves.residual(np.repeat(pq, 4, 0))
+    u_h = np.einsum("ij,ij->i", np.repeat(pq, 4, 0) - a, ht) / hl
+    phi = _basis(u_h)
+    sd_h = np.sqrt(np.einsum("gi,gij,gj->g", phi, cov_h, phi))
+    off = (np.abs(f_h) > np.maximum(STEP_SIGMAS * sd_h, STEP_MIN_PX)) & good_h
+    stepped = off.reshape(K, 4).any(1) & fine
+    fine &= ~stepped
     stats = CornerStats(len(reliable), n_unreliable, int((~fine).sum()), folded)
     return cand[fine].astype(int), p[fine], stats
 

@@ -231,12 +231,21 @@ def project_through_cell(points_in_water: np.ndarray, camera_centre: np.ndarray,
     g, tr = residual(slice(None), uv)
     tr = WallTrace(*(np.array(a) for a in tr))
     active = inside & tr.valid
+    # the 2×2 Jacobian is kept (chord Newton) until the direction has moved more than
+    # ``reuse`` rad from where it was taken: one trace per iteration instead of three
+    Jm = np.zeros((4, N))
+    uv_J = np.full((2, N), np.inf)
+    reuse = 1e-5
     for _ in range(max_iterations):
         idx = np.nonzero(active & (np.abs(g).max(0) > tol_mm))[0]
         if len(idx) == 0:
             break
         sub, g_sub = uv[:, idx], g[:, idx]
-        a, b, c, d = jacobian(idx, sub, g_sub)
+        stale = idx[np.abs(uv_J[:, idx] - sub).max(0) > reuse]
+        if len(stale):
+            Jm[:, stale] = jacobian(stale, uv[:, stale], g[:, stale])
+            uv_J[:, stale] = uv[:, stale]
+        a, b, c, d = Jm[:, idx]
         det = a * d - b * c
         with np.errstate(invalid="ignore", divide="ignore"):
             step = -np.stack([d * g_sub[0] - b * g_sub[1], -c * g_sub[0] + a * g_sub[1]]) / det
@@ -271,20 +280,24 @@ def project_through_cell(points_in_water: np.ndarray, camera_centre: np.ndarray,
     if with_jacobian:
         # implicit function: g(uv, P) = Eᵀ (I − w wᵀ)(P − Q_in) = 0 ⇒ duv/dP = −J⁻¹ Eᵀ (I − w wᵀ)
         vi = np.nonzero(valid)[0]
-        a, b, c, d = (np.ones(N), np.zeros(N), np.zeros(N), np.ones(N))
-        for arr, val in zip((a, b, c, d), jacobian(vi, uv[:, vi], g[:, vi])):
-            arr[vi] = val
+        stale = vi[np.abs(uv_J[:, vi] - uv[:, vi]).max(0) > 0.1 * reuse]
+        if len(stale):
+            Jm[:, stale] = jacobian(stale, uv[:, stale], g[:, stale])
+        a, b, c, d = np.where(valid, Jm, np.array([[1.0], [0.0], [0.0], [1.0]]))
         det = a * d - b * c
-        Jinv = np.stack([np.stack([d, -b]), np.stack([-c, a])]) / det     # (2, 2, N)
+        Jinv = ((d / det, -b / det), (-c / det, a / det))
         w = tr.dir_water
-        E = np.stack([e1, e2])                                           # (2, 3, N)
-        EPw = E - _dot_T(E.transpose(1, 0, 2), w)[:, None, :] * w[None]  # Eᵀ(I − w wᵀ), (2, 3, N)
-        duv = -np.einsum("ikn,kjn->ijn", Jinv, EPw)                       # (2, 3, N)
-        dun = np.einsum("kin,kjn->ijn", E, duv)                           # d(d_un)/dP, (3, 3, N)
+        E = (e1, e2)
+        EPw = [E[k] - _dot_T(E[k], w) * w for k in range(2)]   # rows of Eᵀ(I − w wᵀ), (3, N)
+        duv = [-(Jinv[i][0] * EPw[0] + Jinv[i][1] * EPw[1]) for i in range(2)]
+        dun = e1[:, None] * duv[0][None] + e2[:, None] * duv[1][None]  # d(d_un)/dP, (3, 3, N)
+        # d(unit d)/dP = (I − d dᵀ)/|d_un| · d(d_un)/dP
         norm = np.sqrt(_dot_T(d_un, d_un))
-        proj = (np.eye(3)[:, :, None] - d_local[:, None] * d_local[None]) / norm
-        ddir_local = np.einsum("ikn,kjn->nij", proj, dun)                 # (N, 3, 3)
-        ddir = cell.R[None] @ ddir_local @ cell.R.T[None]                # local → global
+        dl = (dun - d_local[:, None] * _dot_T(d_local, dun)[None]) / norm
+        # local → global on both sides: R · dl · Rᵀ
+        Rm = cell.R
+        tmp = np.tensordot(Rm, dl, axes=(1, 0))                          # (3, 3, N)
+        ddir = np.tensordot(tmp, Rm, axes=(1, 1)).transpose(1, 0, 2)      # (N, 3, 3)
         ddir[~valid] = np.nan
     nan = ~valid[:, None]
     return CellProjection(np.where(nan, np.nan, (cell.R @ d_local).T),

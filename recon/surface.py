@@ -362,7 +362,7 @@ def fit_surface(points: dict[str, np.ndarray], layout: TargetLayout, specimen: S
                 smoothing: float = 1e-3, end_weight: float = 10.0,
                 end_radius_offset_mm: float | None = None, iterations: int = 3,
                 outlier_mm: float = 0.25, s_intervals: int | None = None,
-                membrane_anchored: bool = True, map_resolution: float = 0.34,
+                membrane_anchored: bool = True, map_resolution: float = 0.34, knot_offset: int = 0,
                 ) -> tuple[SurfaceModel, SurfaceResult]:
     """Fit the membrane surface to 3D target points (global mm) and integrate the soil volume.
 
@@ -429,8 +429,12 @@ def fit_surface(points: dict[str, np.ndarray], layout: TargetLayout, specimen: S
                         f"faces {s_lo:.1f}…{s_hi:.1f} mm: check the ring offsets")
 
     # basis sizes from the layout
-    n_int = s_intervals or max(2, int(round((s_hi - s_lo) / spacing)) - 2)
-    knots = _knots(s_lo, s_hi, n_int)
+    # knots follow the data rows: interior knots at evenly spaced fractional row indices, so
+    # that no interval is empty; n_rows − 1 intervals interpolate in s (not-a-knot-like)
+    row_s = np.array([np.mean(s[np.isclose(Z, z, atol=1e-3)]) for z in rows_s])
+    n_int = s_intervals or max(2, len(rows_s) - 1 + knot_offset)
+    inner = np.interp(np.linspace(0, len(rows_s) - 1, n_int + 1)[1:-1], np.arange(len(rows_s)), row_s)
+    knots = np.concatenate([[s_lo] * 4, inner, [s_hi] * 4])
     if fourier_order is None:
         columns = (layout.membrane_aruco.columns if layout.membrane_style == "aruco"
                    else layout.membrane_charuco.squares_x)

@@ -235,8 +235,10 @@ def refine_through_cell(points0: np.ndarray, image_index: np.ndarray, point_inde
         cell_cov = s * s * Sinv
     X[~ok] = np.nan
     cov[~ok] = np.nan
+    n_given = np.bincount(pidx, weights=obs_ok.astype(float), minlength=P).astype(int)
     for p in np.nonzero(~ok)[0]:
-        reason[p] = f"{n_obs[p]} usable sighting(s) through the cell, need {min_rays}"
+        reason[p] = (f"seen in {n_given[p]} image(s), {n_obs[p]} usable through the cell; "
+                     f"need {min_rays}")
     res = np.where(use[:, None], r, np.nan)
     report = {"iterations": n_iter, "converged": converged, "sigma_px_posterior": s_post,
               "sigma_px_used": s, "n_sightings_used": int(use.sum()),

@@ -1,0 +1,190 @@
+"""A photo set's detections → camera poses, cell, 3D membrane targets and soil volume.
+
+Steps (method.md): bundle adjustment of the poses and cell stickers against the control
+targets (in air) → the cell quadric fitted to the sticker corners → every water observation
+traced through both walls → ray-distance triangulation (Eq. 28) → refinement minimising
+reprojection error through the cell → one smooth closed surface → soil volume, faceted volume,
+section areas. Pure: takes detections and typed configuration, returns a ``Reconstruction``.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from recon.bundle import BundleResult, adjust
+from recon.camera import CameraModel, Pose
+from recon.cell import CellQuadric, fit_cell_quadric
+from recon.observations import ImageDetections, corner_key, marker_key
+from recon.refraction import RefractiveIndices, pixel_rays, trace_into_water
+from recon.rig import RigGeometry
+from recon.surface import SurfaceModel, SurfaceResult, fit_surface
+from recon.targets import TargetLayout
+from recon.triangulate import ray_distance_triangulate, refine_through_cell
+
+
+class ReconstructionError(ValueError):
+    """The photo set cannot give a trustworthy volume; the message says why."""
+
+
+@dataclass(frozen=True)
+class ReconOptions:
+    refine: bool = True              # reprojection refinement through the cell after Eq. 28
+    min_rays: int = 3
+    max_point_rms_px: float = 1.5    # a water point whose sightings disagree more is rejected
+    volume_samples: int = 12         # Monte Carlo draws of the points for the volume's σ
+    seed: int = 0
+
+
+@dataclass
+class Reconstruction:
+    bundle: BundleResult
+    cell: CellQuadric
+    cell_report: dict
+    points: dict[str, np.ndarray]            # water targets (global mm)
+    sigma: dict[str, np.ndarray]             # their standard uncertainties (mm per axis)
+    n_rays: dict[str, int]
+    point_rms_px: dict[str, float]
+    unresolved: dict[str, str]               # key → reason
+    surface_model: SurfaceModel | None
+    surface: SurfaceResult | None
+    volume_sigma_mm3: float
+    timings_s: dict[str, float]
+    warnings: list[str] = field(default_factory=list)
+
+
+def _water_groups(layout: TargetLayout) -> set[int]:
+    groups = layout.ids_by_group()
+    ids = set(groups["pedestal"]) | set(groups["cap"])
+    if layout.membrane_style == "aruco":
+        ids |= set(groups["membrane"])
+    return ids
+
+
+def water_observations(detections: list[ImageDetections], poses: list[Pose | None],
+                       layout: TargetLayout):
+    """(keys, image index, point index, uv) of every usable water sighting."""
+    water_ids = _water_groups(layout)
+    use_charuco_markers = False   # the sheet's corners are denser and unbiased
+    charuco_ids = set(layout.membrane.ids) if layout.membrane_style == "charuco" else set()
+    keys: dict[str, int] = {}
+    img, pid, uv = [], [], []
+
+    def add(i, key, p):
+        k = keys.setdefault(key, len(keys))
+        img.append(i)
+        pid.append(k)
+        uv.append(p)
+
+    for i, det in enumerate(detections):
+        if poses[i] is None:
+            continue
+        for mid, centre in zip(det.marker_ids, det.marker_centres):
+            if int(mid) in water_ids or (use_charuco_markers and int(mid) in charuco_ids):
+                add(i, marker_key(mid), centre)
+        for cid, p in zip(det.corner_ids, det.corner_points):
+            add(i, corner_key(cid), p)
+    return (list(keys), np.array(img, int), np.array(pid, int),
+            np.array(uv, float).reshape(-1, 2))
+
+
+def reconstruct(detections: list[ImageDetections], camera: CameraModel, layout: TargetLayout,
+                rig: RigGeometry, options: ReconOptions = ReconOptions(),
+                progress=None) -> Reconstruction:
+    say = progress or (lambda msg: None)
+    timings: dict[str, float] = {}
+    warnings: list[str] = []
+    t0 = time.perf_counter()
+    oriented = [d for d in detections]
+    bundle = adjust(camera, oriented, layout, rig.cell)
+    timings["bundle"] = time.perf_counter() - t0
+    n_ok = sum(p is not None for p in bundle.poses)
+    say(f"poses: {n_ok}/{len(detections)} images oriented, RMS {bundle.rms_px:.3f} px")
+    if n_ok < 3:
+        raise ReconstructionError(f"only {n_ok} image(s) could be oriented "
+                                  f"({'; '.join(f'{i}: {r}' for i, r in bundle.dropped.items())})")
+    warnings += list(bundle.warnings)
+
+    t = time.perf_counter()
+    corner_keys = [k for k in bundle.tie_points if k.count(":") == 2]
+    if len(corner_keys) < 12:
+        raise ReconstructionError(f"only {len(corner_keys)} cell-sticker corners measured: "
+                                  "the cell's shape cannot be fitted (need ≥ 12)")
+    wall_pts = np.array([bundle.tie_points[k] for k in corner_keys])
+    cell, wall_res, cell_report = fit_cell_quadric(wall_pts, rig.cell)
+    timings["cell"] = time.perf_counter() - t
+    say(f"cell: radius {np.sqrt(cell.C):.3f} mm at its centre, tilt {cell.tilt_deg:.3f}°, "
+        f"fit RMS {1000 * float(np.sqrt(np.mean(wall_res ** 2))):.1f} µm")
+
+    t = time.perf_counter()
+    ns = RefractiveIndices.from_nominal(rig.cell)
+    keys, img, pid, uv = water_observations(detections, bundle.poses, layout)
+    if not keys:
+        raise ReconstructionError("no membrane, pedestal or cap targets were seen in the oriented images")
+    origins = np.empty((len(uv), 3))
+    dirs = np.empty((len(uv), 3))
+    for i in np.unique(img):
+        m = img == i
+        c, d = pixel_rays(camera, bundle.poses[i], uv[m])
+        origins[m], dirs[m] = c, d
+    p_in, d_w, valid = trace_into_water(origins, dirs, cell, ns.n_air, ns.n_acrylic, ns.n_water)
+    if not valid.all():
+        warnings.append(f"{int((~valid).sum())} water sightings miss the cell wall model: dropped")
+    img, pid, uv, p_in, d_w, origins = (x[valid] for x in (img, pid, uv, p_in, d_w, origins))
+    # unweighted Eq. 28 is the starting point; the refinement below weights by image error
+    tri = ray_distance_triangulate(p_in, d_w, pid, len(keys), min_rays=options.min_rays)
+    timings["triangulate"] = time.perf_counter() - t
+    X = tri.points
+    sigma = np.full_like(X, np.nan)
+    rms = np.full(len(keys), np.nan)
+    if options.refine:
+        t = time.perf_counter()
+        ok = np.isfinite(X).all(1)
+        use = ok[pid]
+        ref = refine_through_cell(np.where(ok[:, None], X, 0.0), img[use], pid[use], uv[use], camera,
+                                  [p if p is not None else Pose(np.eye(3), np.zeros(3)) for p in bundle.poses],
+                                  cell, ns, min_rays=options.min_rays)
+        good = ok & np.isfinite(ref.points).all(1)
+        X = np.where(good[:, None], ref.points, np.nan)
+        sigma, rms = ref.sigma, ref.rms_px
+        timings["refine"] = time.perf_counter() - t
+    unresolved: dict[str, str] = {}
+    for k, key in enumerate(keys):
+        if not np.isfinite(X[k]).all():
+            unresolved[key] = str(tri.reason[k]) if tri.reason[k] else "not resolved"
+        elif np.isfinite(rms[k]) and rms[k] > options.max_point_rms_px:
+            unresolved[key] = f"sightings disagree (RMS {rms[k]:.2f} px)"
+    n_rays = np.bincount(pid, minlength=len(keys))
+    points = {key: X[k] for k, key in enumerate(keys) if key not in unresolved}
+    say(f"targets: {len(points)} resolved, {len(unresolved)} unresolved")
+
+    t = time.perf_counter()
+    model, surf = fit_surface(points, layout, rig.specimen)
+    timings["surface"] = time.perf_counter() - t
+    warnings += list(surf.warnings)
+
+    # volume uncertainty: re-fit with the points drawn from their uncertainties
+    t = time.perf_counter()
+    vol_sigma = float("nan")
+    if options.volume_samples > 1:
+        rng = np.random.default_rng(options.seed)
+        key_index = {key: k for k, key in enumerate(keys)}
+        vols = []
+        for _ in range(options.volume_samples):
+            drawn = {}
+            for key, p in points.items():
+                s = sigma[key_index[key]]
+                drawn[key] = p + (rng.normal(0.0, 1.0, 3) * s if np.isfinite(s).all() else 0.0)
+            vols.append(fit_surface(drawn, layout, rig.specimen)[1].soil_volume_mm3)
+        vol_sigma = float(np.std(vols, ddof=1))
+    timings["volume_sigma"] = time.perf_counter() - t
+    say(f"soil volume {surf.soil_volume_mm3:.1f} ± {vol_sigma:.1f} mm³")
+    key_index = {key: k for k, key in enumerate(keys)}
+    return Reconstruction(
+        bundle=bundle, cell=cell, cell_report=cell_report, points=points,
+        sigma={k: sigma[key_index[k]] for k in points},
+        n_rays={k: int(n_rays[key_index[k]]) for k in keys},
+        point_rms_px={k: float(rms[key_index[k]]) for k in points},
+        unresolved=unresolved, surface_model=model, surface=surf, volume_sigma_mm3=vol_sigma,
+        timings_s=timings, warnings=warnings)

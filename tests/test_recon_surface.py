@@ -1,0 +1,231 @@
+"""recon.surface: soil volume and sections from 3D membrane target points.
+
+Checked against closed forms (an analytic barrel sampled at other layouts than the default),
+against the simulated world's exact target points (tests.fakes.truth.target_truth), and, when
+the rendered sets are present, against their truth.json.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from recon.rig import SpecimenNominal
+from recon.surface import fit_surface, marker_centre_to_surface, soil_mesh
+from recon.targets import ArucoGrid, CharucoSheet, MarkerRing, TargetLayout
+
+R, H, A, E = 35.5, 140.0, 3.0, 0.1     # barrel: r(θ, z) = R + A sin²(πz/H)(1 + E cos 2θ)
+
+
+def barrel_radius(theta, z):
+    return R + A * np.sin(np.pi * z / H) ** 2 * (1 + E * np.cos(2 * theta))
+
+
+def barrel_volume() -> float:
+    """∫∫ r²/2 dθ dz with ∫sin² = H/2, ∫sin⁴ = 3H/8, ∫(1 + E cos 2θ)² dθ = 2π(1 + E²/2)."""
+    return np.pi * H * (R * R + R * A + 3.0 / 8.0 * A * A * (1 + E * E / 2))
+
+
+def barrel_section_area(z):
+    s2 = np.sin(np.pi * z / H) ** 2
+    return np.pi * (R * R + 2 * R * A * s2 + A * A * s2 * s2 * (1 + E * E / 2))
+
+
+def rotation(ax_deg: float, ay_deg: float) -> np.ndarray:
+    ax, ay = np.deg2rad([ax_deg, ay_deg])
+    rx = np.array([[1, 0, 0], [0, np.cos(ax), -np.sin(ax)], [0, np.sin(ax), np.cos(ax)]])
+    ry = np.array([[np.cos(ay), 0, np.sin(ay)], [0, 1, 0], [-np.sin(ay), 0, np.cos(ay)]])
+    return ry @ rx
+
+
+ROT, SHIFT = rotation(0.4, -0.3), np.array([1.2, -0.7, 0.05])   # a tilted, offset specimen
+
+
+def place(theta, z, radius):
+    """Specimen-frame cylindrical (θ, z, ρ) → global points, N × 3."""
+    p = np.stack([radius * np.cos(theta), radius * np.sin(theta), np.asarray(z, float) + 0 * theta], -1)
+    return p @ ROT.T + SHIFT
+
+
+def diagonals_centre(corners: np.ndarray) -> np.ndarray:
+    """What a detector measures: the closest point of the quad's two diagonals (0–2, 1–3)."""
+    p, u = corners[0], corners[2] - corners[0]
+    q, v = corners[1], corners[3] - corners[1]
+    w = p - q
+    a, b, c, d, e = u @ u, u @ v, v @ v, u @ w, v @ w
+    den = a * c - b * b
+    return 0.5 * (p + (b * e - c * d) / den * u + q + (a * e - b * d) / den * v)
+
+
+def marker_on_barrel(theta, z, half):
+    """A square marker of half size ``half`` bent onto the barrel: its diagonals' centre."""
+    th = theta + np.array([-1, 1, 1, -1]) * half / R       # printed on the unstretched radius R
+    zz = z + np.array([1, 1, -1, -1]) * half
+    return diagonals_centre(place(th, zz, barrel_radius(th, zz)))
+
+
+def ring_points(ring: MarkerRing, z_face: float, sign: float, chord: bool) -> dict:
+    """Markers on a platen of radius R, ``offset_mm`` below (sign −1) / above (+1) its face."""
+    out = {}
+    h = ring.marker_mm / 2
+    for k, i in enumerate(ring.ids):
+        th = np.deg2rad(ring.theta0_deg) + 2 * np.pi * k / ring.count
+        z = z_face + sign * ring.offset_mm
+        if chord:
+            ths = th + np.array([-1, 1, 1, -1]) * h / R
+            zs = z + np.array([1, 1, -1, -1]) * h
+            out[f"marker:{i}"] = diagonals_centre(place(ths, zs, np.full(4, R)))
+        else:
+            out[f"marker:{i}"] = place(np.array(th), z, R)
+    return out
+
+
+ARUCO = TargetLayout(membrane_style="aruco",
+                     membrane_aruco=ArucoGrid(rings=9, columns=12, marker_mm=5.0, first_id=0,
+                                              z_first_mm=10.0, z_last_mm=130.0, theta0_deg=10.0),
+                     pedestal=MarkerRing(count=10, marker_mm=5.0, first_id=200, offset_mm=9.0),
+                     cap=MarkerRing(count=12, marker_mm=5.0, first_id=220, offset_mm=15.0,
+                                    theta0_deg=7.0))
+SQ = 2 * np.pi * R / 20
+CHARUCO = TargetLayout(membrane_style="charuco",
+                       membrane_charuco=CharucoSheet(squares_x=20, squares_y=12, square_mm=SQ,
+                                                     marker_mm=0.7 * SQ, z_bottom_mm=3.1,
+                                                     seam_deg=37.0),
+                       pedestal=ARUCO.pedestal, cap=ARUCO.cap)
+NO_MEMBRANE = SpecimenNominal(diameter_mm=2 * R, height_mm=H, membrane_mm=0.0)
+
+
+def barrel_points(layout: TargetLayout, chord: bool = True) -> dict:
+    pts = {}
+    if layout.membrane_style == "aruco":
+        g = layout.membrane_aruco
+        for r, z in enumerate(g.ring_heights_mm()):
+            for c in range(g.columns):
+                th = np.deg2rad(g.theta0_deg) + 2 * np.pi * c / g.columns
+                key = f"marker:{g.first_id + r * g.columns + c}"
+                pts[key] = (marker_on_barrel(th, z, g.marker_mm / 2) if chord
+                            else place(np.array(th), z, barrel_radius(th, z)))
+    else:
+        cs = layout.membrane_charuco
+        nx = cs.squares_x - 1
+        for j in range(cs.squares_y - 1):          # inner corners, OpenCV order, rows from the top
+            for i in range(nx):
+                x, y = (i + 1) * cs.square_mm, (j + 1) * cs.square_mm
+                th = np.deg2rad(cs.seam_deg) + x / R
+                z = cs.z_bottom_mm + cs.height_mm - y
+                pts[f"corner:{j * nx + i}"] = place(np.array(th), z, barrel_radius(th, z))
+    pts.update(ring_points(layout.pedestal, 0.0, -1.0, chord))
+    pts.update(ring_points(layout.cap, H, +1.0, chord))
+    return pts
+
+
+# ---- closed forms --------------------------------------------------------------------------
+@pytest.mark.parametrize("layout", [ARUCO, CHARUCO], ids=["aruco-9x12", "charuco-20x12"])
+def test_barrel_volume_and_sections_match_the_closed_form(layout):
+    model, res = fit_surface(barrel_points(layout), layout, NO_MEMBRANE)
+    V = barrel_volume()
+    assert abs(res.soil_volume_mm3 / V - 1) < 5e-5, (res.soil_volume_mm3, V)
+    assert res.z_top_mm - res.z_bottom_mm == pytest.approx(H, abs=1e-3)
+    assert np.allclose(res.axis_dir, ROT[:, 2], atol=1e-6)
+    z = res.section_z_mm - res.z_bottom_mm
+    assert np.allclose(res.section_area_mm2, barrel_section_area(z), rtol=2e-4)
+    assert res.fit_rms_mm < 0.01 and not res.warnings, res.warnings
+    # the paper's faceted mesh through 12 (aruco) or 19 (charuco) points a row reads low
+    assert -0.06 < res.faceted_volume_mm3 / V - 1 < -0.005
+
+
+def test_faceted_volume_is_the_polygon_bias_of_the_ring_count():
+    """Through n points a row on a cylinder the mesh holds (n/2π)·sin(2π/n) of the volume."""
+    layout = TargetLayout(membrane_style="aruco",
+                          membrane_aruco=ArucoGrid(rings=6, columns=16, z_first_mm=10, z_last_mm=130),
+                          pedestal=MarkerRing(count=16, offset_mm=10), cap=MarkerRing(count=16, first_id=220, offset_mm=10))
+    pts = {}
+    g = layout.membrane_aruco
+    for r, z in enumerate(g.ring_heights_mm()):
+        for c in range(16):
+            pts[f"marker:{r * 16 + c}"] = place(np.array(2 * np.pi * c / 16), z, R)
+    for ring, z in ((layout.pedestal, -10.0), (layout.cap, H + 10.0)):
+        for k, i in enumerate(ring.ids):
+            pts[f"marker:{i}"] = place(np.array(2 * np.pi * k / 16), z, R)
+    _, res = fit_surface(pts, layout, NO_MEMBRANE, marker_centres="surface")
+    V = np.pi * R * R * H
+    assert res.soil_volume_mm3 == pytest.approx(V, rel=1e-6)
+    assert res.faceted_volume_mm3 / V == pytest.approx(16 / (2 * np.pi) * np.sin(2 * np.pi / 16), rel=1e-6)
+
+
+def test_marker_centre_correction_is_the_sagitta():
+    """A marker of half width a on a cylinder of radius r: the chord centre is r(1 − cos(a/r)) in."""
+    r, a = 35.8, 3.0
+    corners = np.array([[r * np.cos(t), r * np.sin(t), z] for t, z in
+                        ((-a / r, 3), (a / r, 3), (a / r, -3), (-a / r, -3))])
+    c = diagonals_centre(corners)
+    assert np.linalg.norm(c[:2]) == pytest.approx(r * np.cos(a / r), abs=1e-9)
+    fixed = marker_centre_to_surface(c[None], np.array([[1.0, 0, 0]]), a, 1 / r)
+    assert np.linalg.norm(fixed[0, :2]) == pytest.approx(r, abs=1e-9)
+
+
+def test_noise_averages_out():
+    rng = np.random.default_rng(3)
+    pts = {k: p + rng.normal(0, 0.01, 3) for k, p in barrel_points(CHARUCO).items()}
+    _, res = fit_surface(pts, CHARUCO, NO_MEMBRANE)
+    assert abs(res.soil_volume_mm3 / barrel_volume() - 1) < 2e-4
+    assert 0.004 < res.fit_rms_mm < 0.012
+
+
+def test_soil_mesh_is_watertight_and_holds_the_volume():
+    model, res = fit_surface(barrel_points(ARUCO), ARUCO, NO_MEMBRANE)
+    mesh = soil_mesh(model)
+    assert mesh.is_watertight and mesh.is_winding_consistent
+    assert mesh.volume == pytest.approx(res.soil_volume_mm3, rel=5e-4)
+
+
+def test_outliers_are_left_out_and_named():
+    pts = barrel_points(ARUCO)
+    pts["marker:40"] = pts["marker:40"] + np.array([2.0, 0.0, 0.0])
+    _, res = fit_surface(pts, ARUCO, NO_MEMBRANE)
+    assert any("marker:40" in w for w in res.warnings)
+    assert abs(res.soil_volume_mm3 / barrel_volume() - 1) < 1e-4
+
+
+def test_too_few_points_is_an_error():
+    pts = dict(list(barrel_points(ARUCO).items())[:5])
+    with pytest.raises(ValueError, match="membrane points"):
+        fit_surface(pts, ARUCO, NO_MEMBRANE)
+
+
+# ---- the simulated world: exact target points, membrane thickness ----------------------------
+@pytest.mark.parametrize("style", ["charuco", "aruco"])
+def test_world_truth_points_give_the_true_soil_volume(style):
+    from tests.fakes.truth import target_truth
+    from tests.fakes.world import default_world
+
+    w = default_world(layout=style)
+    truth = target_truth(w)
+    pts = {}
+    for k, t in truth.items():
+        if t["group"] in ("membrane", "pedestal", "cap"):
+            pts[k] = (np.array(t["point"]) if "point" in t
+                      else diagonals_centre(np.array(t["corners"])))   # as a detector sees it
+    spec = w.specimen_geometry()
+    _, res = fit_surface(pts, w.layout, SpecimenNominal())
+    assert abs(res.soil_volume_mm3 / spec.soil_volume() - 1) < 5e-5
+    assert res.z_top_mm - res.z_bottom_mm == pytest.approx(spec.height, abs=0.01)
+
+
+# ---- rendered sets' truth (skipped without /tmp/ds) ------------------------------------------
+@pytest.mark.parametrize("name", ["charuco_q_d6", "aruco_q_d6", "charuco_q_d0"])
+def test_rendered_set_truth_points_give_the_true_soil_volume(name):
+    path = Path("/tmp/ds") / name / "truth.json"
+    if not path.exists():
+        pytest.skip(f"{path} not rendered")
+    truth = json.loads(path.read_text())
+    style = truth["layout"]["membrane_style"]
+    pts = {}
+    for k, t in truth["targets"].items():
+        if t["group"] in ("membrane", "pedestal", "cap"):
+            pts[k] = (np.array(t["point"]) if "point" in t
+                      else diagonals_centre(np.array(t["corners"])))
+    _, res = fit_surface(pts, TargetLayout(membrane_style=style), SpecimenNominal())
+    assert abs(res.soil_volume_mm3 / truth["soil_volume_mm3"] - 1) < 5e-5
