@@ -5,26 +5,34 @@ the handful of primitive operations a camera session offers — with a timeout o
 
     capture(path) = drain pending events → trigger capture → file_get → save → delete on camera
 
-(python-gphoto2's ``examples/time_lapse.py`` pattern). "I/O in progress" / "device busy", the
-known libgphoto2 failures after many captures (python-gphoto2 #65, libgphoto2 #660), are
-recovered by re-initialising the session and trying again, ``busy_retries`` times, then raised as
-a ``CameraBusyError`` that says what to do. A call that does not return within ``call_timeout_s``
-raises ``CameraError``; the camera refuses further calls until the stuck call has returned, and
-then re-initialises. Settings changed through ``apply_settings`` are restored on ``close``.
+(python-gphoto2's ``examples/time_lapse.py`` pattern). Recovery, by what went wrong:
+- "I/O in progress" / "device busy" (``CameraBusyError``; python-gphoto2 #65, libgphoto2 #660):
+  re-initialise the session and try again, ``busy_retries`` times, then a ``CameraBusyError``
+  that says what to do;
+- a call that does not return within ``call_timeout_s``: ``CameraError``; further calls are
+  refused until the stuck call has returned, then the session is re-opened;
+- any other camera error but a refusal (``CameraRefusedError``: a setting it does not offer),
+  e.g. the cable pulled: the session is re-opened on the next call, with back-off. A replugged
+  camera comes back on a new USB port, so ``discover`` (when given) lists the cameras attached
+  now and the one with this camera's serial number is taken; the settings applied through
+  ``apply_settings`` are applied again. Calls during the back-off fail at once, saying why.
+Settings changed through ``apply_settings`` are restored on ``close``.
 
-``Gphoto2Backend`` is the real session (imports ``gphoto2`` only when used); ``list_cameras``
-and ``open_camera`` find cameras by port (``usb:001,007``) or serial number. Several cameras can
-be open at once, each on its own port.
+The gphoto2 session is ``drivers.gphoto2_backend.Gphoto2Backend``; ``list_cameras`` and
+``open_camera`` there find cameras by port (``usb:001,007``) or serial number (they are also
+importable from here). Several cameras can be open at once, each on its own port.
 """
 from __future__ import annotations
 
 import os
 import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any, Callable, Mapping, Protocol, runtime_checkable
+from typing import Any, Callable, Mapping, Protocol, Sequence, runtime_checkable
 
-from drivers.errors import CameraBusyError, CameraError, DeviceStateError, NoCameraError
+from drivers.backoff import Backoff
+from drivers.errors import (CameraBusyError, CameraError, CameraLostError, CameraRefusedError,
+                            DeviceStateError, NoCameraError)
 
 __all__ = ["Camera", "CameraBackend", "CameraInfo", "TetheredCamera", "Gphoto2Backend",
            "list_cameras", "open_camera", "choose_camera", "SETTING_NAMES"]
@@ -62,7 +70,8 @@ class Camera(Protocol):
 @runtime_checkable
 class CameraBackend(Protocol):
     """The primitive operations of one camera session. Errors: ``CameraBusyError`` for the
-    recoverable busy states, ``CameraError`` for anything else."""
+    recoverable busy states, ``CameraLostError`` when the camera is not on its port,
+    ``CameraRefusedError`` for a refused request, ``CameraError`` for anything else."""
 
     info: CameraInfo
 
@@ -79,23 +88,31 @@ class CameraBackend(Protocol):
 
 class TetheredCamera:
     def __init__(self, backend: CameraBackend, name: str = "camera", call_timeout_s: float = 10.0,
-                 busy_retries: int = 2) -> None:
+                 busy_retries: int = 2,
+                 discover: Callable[[], Sequence[CameraBackend]] | None = None,
+                 backoff: Backoff | None = None) -> None:
         self.backend = backend
         self.name = name
         self.call_timeout_s = call_timeout_s
         self.busy_retries = busy_retries
+        self._discover = discover
+        self._backoff = backoff or Backoff(initial_s=0.5, max_s=10.0)
         self._lock = threading.Lock()
         self._stuck: threading.Thread | None = None
         self._stuck_what = ""
         self._original: dict[str, str] = {}   # config name -> value before apply_settings
+        self._applied: dict[str, str] = {}    # config name -> value apply_settings set
         self._undeleted: list[tuple[str, str]] = []
+        self._suspect: CameraError | None = None  # why the session must be re-opened
+        self._serial = backend.info.serial
         self._open = False
         self._call("init", backend.init)
+        self._learn_serial()
         self._open = True
 
     @property
     def info(self) -> CameraInfo:
-        return self.backend.info
+        return replace(self.backend.info, serial=self._serial)
 
     @property
     def port(self) -> str:
@@ -104,61 +121,89 @@ class TetheredCamera:
     # --- the Camera interface ----------------------------------------------------------------
     def settings(self) -> dict[str, str]:
         with self._lock:
-            available = self._call("list settings", self.backend.config_names)
-            out = {}
-            for logical, candidates in SETTING_NAMES.items():
-                name = next((c for c in candidates if c in available), None)
-                if name is not None:
-                    out[logical] = self._call(f"read {name}", self.backend.get_config, name)
-            return out
+            return self._guarded(self._read_settings)
 
     def apply_settings(self, settings: Mapping[str, str]) -> dict[str, str]:
         """Set each logical setting, read it back, and return what the camera now reports."""
         with self._lock:
-            available = self._call("list settings", self.backend.config_names)
-            result = {}
-            for logical, value in settings.items():
-                name = self._config_name(logical, available)
-                before = self._call(f"read {name}", self.backend.get_config, name)
-                self._original.setdefault(name, before)
-                self._call(f"set {name}={value!r}", self.backend.set_config, name, str(value))
-                back = self._call(f"read {name}", self.backend.get_config, name)
-                if back != str(value):
-                    raise DeviceStateError(self.name, self.port,
-                                           f"{logical} ({name}) set to {value!r} but reads back {back!r}")
-                result[logical] = back
-            return result
+            return self._guarded(self._apply, settings)
 
     def capture(self, path: str | Path) -> Path:
         """Take one photo and save it at ``path`` (written whole, then renamed into place)."""
-        path = Path(path)
         with self._lock:
-            last: CameraBusyError | None = None
-            for attempt in range(1 + self.busy_retries):
-                if attempt:
-                    self._reinit()
-                try:
-                    return self._capture_once(path)
-                except CameraBusyError as exc:
-                    last = exc
-            assert last is not None
-            raise CameraBusyError(self.name, self.port,
-                                  f"still busy after {1 + self.busy_retries} attempts, re-initialised "
-                                  f"before each retry (last: {last.what}); unplug and replug the "
-                                  f"camera or power-cycle it")
+            return self._guarded(self._capture, Path(path))
 
     def close(self) -> None:
         with self._lock:
             if not self._open:
                 return
+            self._open = False
             try:
-                for name, value in self._original.items():
-                    self._call(f"restore {name}", self.backend.set_config, name, value)
+                if self._original:
+                    self._ensure_session()
+                    for name, value in self._original.items():
+                        self._call(f"restore {name}", self.backend.set_config, name, value)
             finally:
-                self._open = False
-                self._call("exit", self.backend.exit)
+                if self._stuck is None or not self._stuck.is_alive():
+                    try:
+                        self._call("exit", self.backend.exit)
+                    except CameraError:
+                        if self._suspect is None:
+                            raise  # a lost camera's session cannot be closed cleanly: expected
 
     # --- sequencing --------------------------------------------------------------------------
+    def _guarded(self, fn: Callable[..., Any], *args: Any) -> Any:
+        """Run one operation on a working session; a camera error other than a refusal makes
+        the next operation re-open the session."""
+        self._ensure_session()
+        try:
+            return fn(*args)
+        except CameraRefusedError:
+            raise
+        except CameraError as exc:
+            self._suspect = exc
+            raise
+
+    def _read_settings(self) -> dict[str, str]:
+        available = self._call("list settings", self.backend.config_names)
+        out = {}
+        for logical, candidates in SETTING_NAMES.items():
+            name = next((c for c in candidates if c in available), None)
+            if name is not None:
+                out[logical] = self._call(f"read {name}", self.backend.get_config, name)
+        return out
+
+    def _apply(self, settings: Mapping[str, str]) -> dict[str, str]:
+        available = self._call("list settings", self.backend.config_names)
+        result = {}
+        for logical, value in settings.items():
+            name = self._config_name(logical, available)
+            before = self._call(f"read {name}", self.backend.get_config, name)
+            self._original.setdefault(name, before)
+            self._call(f"set {name}={value!r}", self.backend.set_config, name, str(value))
+            back = self._call(f"read {name}", self.backend.get_config, name)
+            if back != str(value):
+                raise DeviceStateError(self.name, self.port,
+                                       f"{logical} ({name}) set to {value!r} but reads back {back!r}")
+            self._applied[name] = back
+            result[logical] = back
+        return result
+
+    def _capture(self, path: Path) -> Path:
+        last: CameraBusyError | None = None
+        for attempt in range(1 + self.busy_retries):
+            if attempt:
+                self._reinit()
+            try:
+                return self._capture_once(path)
+            except CameraBusyError as exc:
+                last = exc
+        assert last is not None
+        raise CameraBusyError(self.name, self.port,
+                              f"still busy after {1 + self.busy_retries} attempts, re-initialised "
+                              f"before each retry (last: {last.what}); unplug and replug the "
+                              f"camera or power-cycle it")
+
     def _capture_once(self, path: Path) -> Path:
         self._retry_deletes()
         self._drain()
@@ -186,12 +231,59 @@ class TetheredCamera:
             except CameraError:
                 self._undeleted.append((folder, name))
 
-    def _reinit(self) -> None:
+    # --- sessions ----------------------------------------------------------------------------
+    def _ensure_session(self) -> None:
+        if self._stuck is not None:
+            if self._stuck.is_alive():
+                raise CameraError(self.name, self.port,
+                                  f"an earlier call ({self._stuck_what}) has not returned; "
+                                  f"power-cycle the camera")
+            self._stuck = None
+        if self._suspect is None:
+            return
+        if not self._backoff.ready():
+            raise CameraLostError(self.name, self.port,
+                                  self._backoff.refusal(f"not re-opened since: {self._suspect.what}"))
+        try:
+            self._reopen()
+        except CameraError as exc:
+            self._backoff.failed(exc.what)
+            raise CameraLostError(self.name, self.port, f"re-opening after "
+                                  f"'{self._suspect.what}' failed: {exc.what} (next attempt in "
+                                  f"{self._backoff.wait_s():.2f} s)") from exc
+        self._backoff.succeeded()
+        self._suspect = None
+
+    def _reopen(self) -> None:
         try:
             self._call("exit", self.backend.exit)
         except CameraError:
             pass  # a session in a bad state may refuse to close; init starts a fresh one
+        backend = self.backend
+        if self._discover is not None:
+            found = list(self._discover())
+            by_serial = bool(self._serial)
+            info = choose_camera([b.info for b in found], None if by_serial else self.port,
+                                 self._serial or None, self.name)
+            backend = next(b for b in found if b.info == info)
+        self._call("init", backend.init)
+        self.backend = backend
+        self._learn_serial()
+        for name, value in self._applied.items():
+            self._call(f"set {name}={value!r}", backend.set_config, name, value)
+
+    def _reinit(self) -> None:
+        try:
+            self._call("exit", self.backend.exit)
+        except CameraError:
+            pass
         self._call("init", self.backend.init)
+
+    def _learn_serial(self) -> None:
+        """Read the body's serial number (opened by port): the port changes on replug."""
+        if not self._serial and "serialnumber" in self._call("list settings",
+                                                             self.backend.config_names):
+            self._serial = self._call("read serialnumber", self.backend.get_config, "serialnumber")
 
     def _config_name(self, logical: str, available: set[str]) -> str:
         if logical not in SETTING_NAMES:
@@ -200,19 +292,11 @@ class TetheredCamera:
         for candidate in SETTING_NAMES[logical]:
             if candidate in available:
                 return candidate
-        raise CameraError(self.name, self.port, f"camera has no {logical} setting "
-                          f"(looked for {', '.join(SETTING_NAMES[logical])})")
+        raise CameraRefusedError(self.name, self.port, f"camera has no {logical} setting "
+                                 f"(looked for {', '.join(SETTING_NAMES[logical])})")
 
     def _call(self, what: str, fn: Callable[..., Any], *args: Any) -> Any:
         """Run one backend call on a worker thread and wait at most ``call_timeout_s``."""
-        if self._stuck is not None:
-            if self._stuck.is_alive():
-                raise CameraError(self.name, self.port,
-                                  f"an earlier call ({self._stuck_what}) has not returned; "
-                                  f"power-cycle the camera")
-            self._stuck = None
-            if what != "init":
-                self._reinit()
         box: dict[str, Any] = {}
 
         def run() -> None:
@@ -231,154 +315,6 @@ class TetheredCamera:
         if "error" in box:
             raise box["error"]
         return box.get("value")
-
-
-def _save(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".part")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-# --- gphoto2 ---------------------------------------------------------------------------------
-# libgphoto2 result codes that re-initialising the session can cure
-_BUSY_CODES = {-110,  # GP_ERROR_CAMERA_BUSY: "I/O in progress" (PTP Device Busy maps here too)
-               -7,    # GP_ERROR_IO
-               -10,   # GP_ERROR_TIMEOUT
-               -34, -35}  # GP_ERROR_IO_READ / GP_ERROR_IO_WRITE
-
-
-def _gphoto2(device: str = "camera", port: str = "gphoto2"):
-    try:
-        import gphoto2 as gp
-    except ImportError as exc:
-        raise CameraError(device, port, f"python-gphoto2 / libgphoto2 cannot be loaded ({exc})") from exc
-    return gp
-
-
-class Gphoto2Backend:
-    """A real camera session through python-gphoto2, on one port."""
-
-    def __init__(self, info: CameraInfo, name: str = "camera") -> None:
-        self.info = info
-        self.name = name
-        self._gp = _gphoto2(name, info.port)
-        self._camera = None
-
-    def _error(self, what: str, exc: Exception) -> CameraError:
-        code = getattr(exc, "code", None)
-        cls = CameraBusyError if code in _BUSY_CODES else CameraError
-        return cls(self.name, self.info.port, f"{what}: gphoto2 error {code} ({exc})")
-
-    def _do(self, what: str, fn: Callable[[], Any]) -> Any:
-        try:
-            return fn()
-        except self._gp.GPhoto2Error as exc:
-            raise self._error(what, exc) from exc
-
-    def init(self) -> None:
-        gp = self._gp
-        camera = gp.Camera()
-
-        def setup() -> None:
-            ports = gp.PortInfoList()
-            ports.load()
-            camera.set_port_info(ports[ports.lookup_path(self.info.port)])
-            if self.info.model:
-                abilities = gp.CameraAbilitiesList()
-                abilities.load()
-                camera.set_abilities(abilities[abilities.lookup_model(self.info.model)])
-            camera.init()
-
-        self._do("init", setup)
-        self._camera = camera
-
-    def exit(self) -> None:
-        if self._camera is not None:
-            camera, self._camera = self._camera, None
-            self._do("exit", camera.exit)
-
-    def _cam(self):
-        if self._camera is None:
-            raise CameraError(self.name, self.info.port, "session is not initialised")
-        return self._camera
-
-    def wait_for_event(self, timeout_ms: int) -> str:
-        gp = self._gp
-        kind, _data = self._do("wait_for_event", lambda: self._cam().wait_for_event(timeout_ms))
-        return {gp.GP_EVENT_TIMEOUT: "timeout", gp.GP_EVENT_FILE_ADDED: "file_added",
-                gp.GP_EVENT_CAPTURE_COMPLETE: "capture_complete"}.get(kind, "other")
-
-    def trigger_capture(self) -> tuple[str, str]:
-        p = self._do("capture", lambda: self._cam().capture(self._gp.GP_CAPTURE_IMAGE))
-        return p.folder, p.name
-
-    def file_get(self, folder: str, name: str) -> bytes:
-        f = self._do("file_get", lambda: self._cam().file_get(folder, name,
-                                                                self._gp.GP_FILE_TYPE_NORMAL))
-        return bytes(memoryview(f.get_data_and_size()))
-
-    def file_delete(self, folder: str, name: str) -> None:
-        self._do("file_delete", lambda: self._cam().file_delete(folder, name))
-
-    def config_names(self) -> set[str]:
-        root = self._do("get_config", lambda: self._cam().get_config())
-        names: set[str] = set()
-        stack = [root]
-        while stack:
-            w = stack.pop()
-            names.add(w.get_name())
-            stack.extend(w.get_child(i) for i in range(w.count_children()))
-        return names
-
-    def get_config(self, name: str) -> str:
-        w = self._do(f"read {name}", lambda: self._cam().get_single_config(name))
-        return str(w.get_value())
-
-    def set_config(self, name: str, value: str) -> None:
-        def set_() -> None:
-            w = self._cam().get_single_config(name)
-            w.set_value(value)
-            self._cam().set_single_config(name, w)
-        self._do(f"set {name}", set_)
-
-
-def list_cameras(read_serials: bool = False) -> list[CameraInfo]:
-    """Cameras gphoto2 autodetects now; with ``read_serials`` each is opened to read its serial."""
-    gp = _gphoto2()
-    try:
-        found = gp.Camera.autodetect()
-        pairs = [(found.get_name(i), found.get_value(i)) for i in range(found.count())]
-    except gp.GPhoto2Error as exc:
-        raise CameraError("camera", "gphoto2", f"autodetect failed: gphoto2 error {exc.code} ({exc})") from exc
-    cameras = [CameraInfo(model=m, port=p) for m, p in pairs]
-    if read_serials:
-        cameras = [CameraInfo(c.model, c.port, _read_serial(c)) for c in cameras]
-    return cameras
-
-
-def _read_serial(info: CameraInfo) -> str:
-    backend = Gphoto2Backend(info)
-    try:
-        backend.init()
-        return backend.get_config("serialnumber") if "serialnumber" in backend.config_names() else ""
-    except CameraError:
-        return ""
-    finally:
-        try:
-            backend.exit()
-        except CameraError:
-            pass
-
-
-def open_camera(port: str | None = None, serial: str | None = None, name: str = "camera",
-                call_timeout_s: float = 10.0, busy_retries: int = 2) -> TetheredCamera:
-    """Open the camera on ``port``, or the one with serial number ``serial``, or the only one."""
-    chosen = choose_camera(list_cameras(read_serials=serial is not None), port, serial, name)
-    return TetheredCamera(Gphoto2Backend(chosen, name), name, call_timeout_s, busy_retries)
 
 
 def choose_camera(cameras: list[CameraInfo], port: str | None, serial: str | None,
@@ -401,3 +337,21 @@ def choose_camera(cameras: list[CameraInfo], port: str | None, serial: str | Non
         raise NoCameraError(name, where, f"no camera matches (found: {seen}); "
                             "name one by port or serial")
     return chosen[0]
+
+
+def _save(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".part")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def __getattr__(name: str) -> Any:
+    # the gphoto2 session lives in its own module; these names stay importable from here
+    if name in ("Gphoto2Backend", "list_cameras", "open_camera"):
+        from drivers import gphoto2_backend
+        return getattr(gphoto2_backend, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -11,7 +11,8 @@ from __future__ import annotations
 
 __all__ = [
     "DeviceError", "DeviceConnectionError", "DeviceTimeout", "DeviceReplyError",
-    "DeviceRejected", "DeviceStateError", "CameraError", "CameraBusyError", "NoCameraError",
+    "DeviceRejected", "DeviceStateError", "CameraError", "CameraBusyError", "CameraLostError",
+    "CameraRefusedError", "NoCameraError",
 ]
 
 
@@ -54,6 +55,16 @@ class CameraError(DeviceError):
 
 class CameraBusyError(CameraError):
     """The camera reported "I/O in progress" / "device busy": recoverable by re-initialising."""
+
+
+class CameraLostError(CameraError):
+    """The camera cannot be reached on its port (unplugged, switched off, claimed by another
+    program): found again (by serial number) and re-opened, with back-off."""
+
+
+class CameraRefusedError(CameraError, DeviceRejected):
+    """The camera answered, refusing the request (a setting value it does not offer, a file it
+    does not have): the session is fine and is kept."""
 
 
 class NoCameraError(CameraError):

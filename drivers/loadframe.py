@@ -246,9 +246,9 @@ class SerialLoadFrame:
                         return None
                     raw = self._read_reply(port)
                 except _LINK_ERRORS as exc:
-                    self._broken()
-                    raise DeviceConnectionError(self.device, self.port,
-                                                f"link broke during {shown} ({exc})") from exc
+                    cause = f"link broke during {shown} ({exc})"
+                    self._broken(cause)
+                    raise DeviceConnectionError(self.device, self.port, cause) from exc
                 if not raw.endswith(self._reply_term):
                     self._late_reply_possible = True
                     last = DeviceTimeout(self.device, self.port,
@@ -297,22 +297,22 @@ class SerialLoadFrame:
         if self._serial is not None:
             return self._serial
         if not self._backoff.ready():
-            raise DeviceConnectionError(self.device, self.port,
-                                        f"port not open; next attempt in {self._backoff.wait_s():.2f} s")
+            raise DeviceConnectionError(self.device, self.port, self._backoff.refusal("port not open"))
         s = self.profile.serial
         try:
             self._serial = serial.Serial(self.port, baudrate=s.baudrate, bytesize=s.bytesize,
                                          parity=s.parity, stopbits=s.stopbits, timeout=s.timeout_s,
                                          write_timeout=s.timeout_s, exclusive=True)
         except (serial.SerialException, OSError, ValueError) as exc:
-            self._backoff.failed()
-            raise DeviceConnectionError(self.device, self.port, f"cannot open the port ({exc})") from exc
+            cause = f"cannot open the port ({exc})"
+            self._backoff.failed(cause)
+            raise DeviceConnectionError(self.device, self.port, cause) from exc
         self._backoff.succeeded()
         return self._serial
 
-    def _broken(self) -> None:
+    def _broken(self, cause: str) -> None:
         self._close()
-        self._backoff.failed()
+        self._backoff.failed(cause)
 
     def _close(self) -> None:
         if self._serial is not None:

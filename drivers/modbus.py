@@ -3,8 +3,8 @@
 A ``RegisterMap`` (shipped in ``drivers/maps/*.toml``) lists a device's points: table (holding,
 input, coil, discrete), address as printed in the manual, type (int16, uint16, int32, uint32,
 float32, bool), word and byte order, scale and unit. ``ModbusDevice`` reads and writes points by
-name, in the product's units (kPa, mm³, degrees; see ``drivers.units``), merging neighbouring
-points into one request. ``ModbusLink`` is one serial line or TCP endpoint, shared by every
+name, in the product's units (kPa, mm³, degrees; see ``drivers.units``), merging points into one
+request when only other points of the map lie between them. ``ModbusLink`` is one serial line or TCP endpoint, shared by every
 device on it (an RS-485 bus carries several unit ids).
 
 Byte order: Modbus sends each register high byte first (``byte_order = "big"``); 32-bit values
@@ -14,12 +14,15 @@ are two registers, high word first (``word_order = "big"``, "ABCD") unless the m
 from __future__ import annotations
 
 import os
+import select
 import struct
 import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Literal
 
+import serial
 from pymodbus.client import ModbusSerialClient, ModbusTcpClient
 from pymodbus.exceptions import ConnectionException, ModbusException, ModbusIOException
 
@@ -143,7 +146,7 @@ class ModbusLinkSettings:
     bytesize: Literal[7, 8] = 8
     stopbits: Literal[1, 2] = 1
     timeout_s: float = 0.5         # per request attempt
-    retries: int = 1               # a request that gets no valid reply is sent again this many times
+    retries: int = 1               # a request without a valid reply is sent again this many times
     backoff_initial_s: float = 0.05
     backoff_max_s: float = 5.0
 
@@ -165,7 +168,13 @@ class ModbusLinkSettings:
 class ModbusLink:
     """One Modbus line or endpoint; thread-safe; reconnects with back-off.
 
-    Raw traffic is recorded per request so that every error can show the bytes that came back.
+    Each request is sent at most ``1 + retries`` times (pymodbus's own retries are off, so that
+    what happens between attempts is ours). Raw traffic is recorded per attempt so that every
+    error can show the bytes that came back. RTU frames carry no transaction id: after an
+    attempt without a valid reply, the next request first listens for ``timeout_s`` and throws
+    away what arrives, so that a late reply is not taken as the answer to the next request (one
+    later than twice the timeout still could be). TCP replies carry the request's transaction
+    id, and pymodbus skips the ones that do not match.
     """
 
     def __init__(self, settings: ModbusLinkSettings) -> None:
@@ -174,6 +183,7 @@ class ModbusLink:
         self._backoff = Backoff(settings.backoff_initial_s, settings.backoff_max_s)
         self._rx = b""
         self._client: ModbusTcpClient | ModbusSerialClient | None = None
+        self._late_reply_possible = False
 
     @property
     def port(self) -> str:
@@ -212,23 +222,40 @@ class ModbusLink:
     # --- engine ------------------------------------------------------------------------------
     def _execute(self, device: str, unit_id: int, what: str, call: Callable):
         port = f"{self.port} unit {unit_id}"
+        s = self.settings
+        attempts = 1 + s.retries
         with self._lock:
-            for attempt in (1, 2):  # a broken link is reopened once at once; then back-off
+            reopened = False   # a broken link is reopened once at once; then back-off
+            failed = 0
+            while True:
                 client = self._connected(device, port)
+                if self._late_reply_possible:
+                    self._discard_late_reply(client)
+                    client = self._connected(device, port)
                 self._rx = b""
                 try:
                     rr = call(client)
                 except ConnectionException as exc:
                     self._drop()
-                    if attempt == 1:
+                    if not reopened:
+                        reopened = True
                         continue
-                    self._backoff.failed()
-                    raise DeviceConnectionError(device, port, f"link broke during {what} ({exc})",
-                                                self._rx) from exc
+                    cause = f"link broke during {what} ({exc})"
+                    self._backoff.failed(cause)
+                    raise DeviceConnectionError(device, port, cause, self._rx) from exc
                 except ModbusIOException as exc:
-                    s = self.settings
-                    raise DeviceTimeout(device, port, f"no valid reply to {what} within "
-                                        f"{s.timeout_s} s ({s.retries + 1} attempts)", self._rx) from exc
+                    # silence, junk, or a frame for someone else: the device may still be talking
+                    self._late_reply_possible = s.transport == "rtu"
+                    failed += 1
+                    if failed < attempts:
+                        continue
+                    n = f"{attempts} attempt{'s' if attempts > 1 else ''}"
+                    if self._rx:
+                        raise DeviceReplyError(device, port, f"garbled reply to {what}: no valid "
+                                               f"Modbus frame within {s.timeout_s} s ({n})",
+                                               self._rx) from exc
+                    raise DeviceTimeout(device, port, f"no reply to {what} within "
+                                        f"{s.timeout_s} s ({n})", self._rx) from exc
                 except ModbusException as exc:
                     raise DeviceReplyError(device, port, f"{what}: {exc}", self._rx) from exc
                 if rr.isError():
@@ -238,14 +265,28 @@ class ModbusLink:
                                          self._rx)
                 return rr
 
+    def _discard_late_reply(self, client: ModbusTcpClient | ModbusSerialClient) -> None:
+        """Give a late RTU reply ``timeout_s`` more to arrive, and throw it away."""
+        self._late_reply_possible = False
+        port = getattr(client, "socket", None)
+        if port is None:
+            return
+        end = time.monotonic() + self.settings.timeout_s
+        try:
+            while (remaining := end - time.monotonic()) > 0:
+                ready, _, _ = select.select([port.fileno()], [], [], remaining)
+                if ready:
+                    port.read(max(1, port.in_waiting))
+        except (OSError, ValueError, serial.SerialException):
+            self._drop()   # unplugged meanwhile: the request reconnects (or says why it cannot)
+
     def _connected(self, device: str, port: str) -> ModbusTcpClient | ModbusSerialClient:
         if self._client is not None:
             return self._client
         if not self._backoff.ready():
-            raise DeviceConnectionError(device, port,
-                                        f"not connected; next attempt in {self._backoff.wait_s():.2f} s")
+            raise DeviceConnectionError(device, port, self._backoff.refusal())
         s = self.settings
-        common = dict(timeout=s.timeout_s, retries=s.retries, trace_packet=self._trace)
+        common = dict(timeout=s.timeout_s, retries=0, trace_packet=self._trace)
         if s.transport == "tcp":
             client = ModbusTcpClient(s.host, port=s.tcp_port, **common)
         else:
@@ -253,19 +294,20 @@ class ModbusLink:
                                         bytesize=s.bytesize, stopbits=s.stopbits, **common)
         if not client.connect():
             client.close()
-            self._backoff.failed()
             # pymodbus logs the reason and returns False; name the commonest one ourselves
             missing = s.transport == "rtu" and not os.path.exists(s.serial_port)
-            raise DeviceConnectionError(device, port, "cannot connect"
-                                        + (": no such serial port" if missing else "")
-                                        + f" (next attempt in {self._backoff.wait_s():.2f} s)")
+            cause = "cannot connect" + (": no such serial port" if missing else "")
+            self._backoff.failed(cause)
+            raise DeviceConnectionError(device, port, f"{cause} (next attempt in "
+                                        f"{self._backoff.wait_s():.2f} s)")
         self._backoff.succeeded()
         self._client = client
+        self._late_reply_possible = False   # a fresh connection holds no old replies
         return client
 
     def _trace(self, sending: bool, data: bytes) -> bytes:
         if not sending:
-            self._rx = data  # pymodbus passes the whole receive buffer so far
+            self._rx = data  # pymodbus passes its whole receive buffer so far
         return data
 
     def _drop(self) -> None:
@@ -291,9 +333,8 @@ class ModbusDevice:
         return f"{self.link.port} unit {self.unit_id}"
 
     def read(self, *names: str) -> dict[str, float | bool]:
-        points = [self.map.point(n) for n in names]
         out: dict[str, float | bool] = {}
-        for table, start, count, members in self._spans(points):
+        for table, start, count, members in self.spans(*names):
             values = self.link.read(self.name, self.unit_id, table, start, count)
             for p in members:
                 i = self.map.wire_address(p) - start
@@ -333,8 +374,12 @@ class ModbusDevice:
             raise ValueError(f"{self.name}: {value} for point {p.name!r} is {raw} in the device's "
                              f"counts, which does not fit a {p.type}") from None
 
-    def _spans(self, points: list[RegisterPoint]):
-        """Group points into as few requests as the map's ``max_gap`` allows."""
+    def spans(self, *names: str) -> list[tuple[str, int, int, list[RegisterPoint]]]:
+        """The requests that read ``names``: (table, start, count, points), as few as can be.
+
+        Two points share a request when the registers between them are other points of the map
+        (a device serves those) or no more than the map's ``max_gap`` undefined ones."""
+        points = [self.map.point(n) for n in names]
         spans: list[tuple[str, int, int, list[RegisterPoint]]] = []
         key = lambda p: (p.table, self.map.wire_address(p))  # noqa: E731
         for p in sorted(set(points), key=key):
@@ -342,9 +387,18 @@ class ModbusDevice:
             if spans:
                 table, start, count, members = spans[-1]
                 end = a + p.count
-                if (table == p.table and a <= start + count + self.map.max_gap
+                if (table == p.table and self._undefined(table, start + count, a) <= self.map.max_gap
                         and end - start <= _MAX_SPAN[table]):
                     spans[-1] = (table, start, max(count, end - start), members + [p])
                     continue
             spans.append((p.table, a, p.count, [p]))
         return spans
+
+    def _undefined(self, table: str, first: int, stop: int) -> int:
+        """How many wire addresses in first..stop-1 of ``table`` no point of the map covers."""
+        covered = set()
+        for p in self.map.points:
+            if p.table == table:
+                a = self.map.wire_address(p)
+                covered.update(range(a, a + p.count))
+        return sum(1 for r in range(first, stop) if r not in covered)

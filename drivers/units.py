@@ -29,6 +29,11 @@ BASE_UNIT = {"length": "mm", "force": "kN", "pressure": "kPa", "volume": "mm3",
              "rate": "mm/min", "angle": "deg", "none": "1"}
 
 
+def known_units() -> tuple[str, ...]:
+    """Every unit a profile or map may name."""
+    return tuple(sorted(_UNITS))
+
+
 def quantity(unit: str) -> str:
     """The physical quantity a unit measures; ``ValueError`` for an unknown unit."""
     try:

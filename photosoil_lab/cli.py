@@ -3,7 +3,13 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
+
+# Small dense solves (bundle blocks, surface fits) run many times per second; BLAS thread pools
+# only oversubscribe the two cores that our own process pools already use. Set before numpy loads.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 
 # module path → it must define add_parser(subparsers) and set args.func
 SUBCOMMANDS = (

@@ -11,8 +11,15 @@ excluded by the same test.
 The solver is Levenberg–Marquardt on the reprojection error with a robust loss applied by
 iteratively reweighted normal equations, analytic Jacobians (pose 6 + point 3 per observation)
 and the points eliminated by the Schur complement, so each step solves a 6n × 6n system
-(n images). The covariance comes from the same structure. Units: mm, px; rotations in the
-camera frame: ``R ← exp([ω]×) R``.
+(n images). Gross outliers (> 6 σ) are rejected and the adjustment repeated; then each marker
+gets its own variance per image coordinate from its residuals (detection noise differs between
+markers and between u and v) and the last solve is weighted by them. The covariance is
+(JᵀWJ)⁻¹ σ₀² from the same Schur structure. Units: mm, px; rotations in the camera frame:
+``R ← exp([ω]×) R``.
+
+Speed: every step is vectorised over observations; the dense parts are 6n × 6n. On a loaded
+machine multi-threaded BLAS spin-waits (5× slower here): run with OPENBLAS_NUM_THREADS=1 where
+the cores are already busy (e.g. beside a detection pool).
 """
 from __future__ import annotations
 
@@ -36,7 +43,9 @@ CellCrossing = Callable[[np.ndarray, np.ndarray], np.ndarray]
 class BundleResult:
     poses: list[Pose | None]          # per image (position in ``detections``); None = dropped
     dropped: dict[int, str]           # image index → reason
-    tie_points: dict[str, np.ndarray]  # "marker:<id>:<k>" (corner k, OpenCV order) and "marker:<id>"
+    # "marker:<id>:<k>": sticker corner k (OpenCV order), on the wall; "marker:<id>": the mean of
+    # its four corners (the chord-plane centre, ~sagitta inside the wall), when all four resolved
+    tie_points: dict[str, np.ndarray]
     tie_sigma: dict[str, np.ndarray]  # standard uncertainty per coordinate (mm)
     image_rms_px: dict[int, float]    # per-image reprojection RMS of the observations used
     rms_px: float
@@ -147,11 +156,6 @@ def _sum_by(values: np.ndarray, order: np.ndarray | None, starts: np.ndarray, n:
     return out
 
 
-def _outer_sum(A: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """Per row n: A[n]ᵀ B[n] for (N, 2, i) and (N, 2, j) — the two image coordinates."""
-    return A[:, 0, :, None] * B[:, 0, None, :] + A[:, 1, :, None] * B[:, 1, None, :]
-
-
 def _triangulate(R, C, rays_img, rays_pt, xn, m):
     """Least-squares intersection of rays (the linear ray-distance form); (m, 3) points and
     the smallest eigenvalue of each point's mean (I − r rᵀ), a measure of the ray spread."""
@@ -203,9 +207,7 @@ class _Problem:
         Jp[:, :, 1] = a[:, None, 2] * A[:, :, 0] - a[:, None, 0] * A[:, :, 2]
         Jp[:, :, 2] = a[:, None, 0] * A[:, :, 1] - a[:, None, 1] * A[:, :, 0]
         Jp[:, :, 3:] = A
-        Af, Rf = A[self.free], Ri[self.free]
-        Jx = Af[:, :, 0, None] * Rf[:, None, 0, :] + Af[:, :, 1, None] * Rf[:, None, 1, :] \
-            + Af[:, :, 2, None] * Rf[:, None, 2, :]
+        Jx = A[self.free] @ Ri[self.free]
         return r, Jp, Jx
 
     def normal_equations(self, r, Jp, Jx, w):
@@ -219,8 +221,8 @@ class _Problem:
             U[i] = wJflat[a:b].T @ Jflat[a:b]
             gp[i] = wJflat[a:b].T @ rflat[a:b]
         wJx = Jx * w[f, :, None]
-        Wb = _outer_sum(wJp[f], Jx)
-        V = _sum_by(_outer_sum(wJx, Jx), self.pt_order, self.pt_starts, m)
+        Wb = wJp[f].transpose(0, 2, 1) @ Jx
+        V = _sum_by(wJx.transpose(0, 2, 1) @ Jx, self.pt_order, self.pt_starts, m)
         gx = _sum_by(np.einsum("nki,nk->ni", wJx, r[f]), self.pt_order, self.pt_starts, m)
         return U, Wb, V, gp, gx
 
@@ -234,15 +236,16 @@ class _Problem:
         """S = U − W V⁻¹ Wᵀ (6n × 6n): V⁻¹ = M Mᵀ per point, so S = U − G Gᵀ with G = W M."""
         n = self.n_img
         M = np.linalg.cholesky(Vinv)
-        G = self.dense(np.einsum("nij,njk->nik", Wb, M[self.fp]))
+        G = self.dense(Wb @ M[self.fp])
         S = -(G @ G.T)
         S.reshape(n, 6, n, 6)[np.arange(n), :, np.arange(n), :] += U
         return S
 
 
-def _solve(prob: _Problem, R, t, X, loss, f_scale, q=None, max_iter=40):
+def _solve(prob: _Problem, R, t, X, loss, f_scale, q=None, max_iter=40, tol_mm=1e-4):
     """Robust Levenberg–Marquardt with the points Schur-eliminated; ``q`` (N, 2) relative weights
-    (1/variance, ~1) of the image coordinates, the loss acting on the weighted residuals."""
+    (1/variance, ~1) of the image coordinates, the loss acting on the weighted residuals.
+    Stops when no point or camera moves by more than ``tol_mm`` (rotations: tol_mm per metre)."""
     n, m = prob.n_img, prob.n_free
     fi, fp = prob.fi, prob.fp
     q = np.ones((len(prob.img), 2)) if q is None else q
@@ -269,8 +272,8 @@ def _solve(prob: _Problem, R, t, X, loss, f_scale, q=None, max_iter=40):
             dx = -np.einsum("nij,nj->ni", Vinv, gx + back)
             R_new = _exp_so3(dp[:, :3]) @ R
             t_new, X_new = t + dp[:, 3:], X + dx
-            r_new, _, _ = prob.residuals(R_new, t_new, X_new)
-            cost_new, _ = cost_of(r_new)
+            r_new, Jp_new, Jx_new = prob.residuals(R_new, t_new, X_new, jacobian=True)
+            cost_new, w_new = cost_of(r_new)
             if np.isfinite(cost_new) and cost_new <= cost:
                 improved = True
                 break
@@ -278,14 +281,11 @@ def _solve(prob: _Problem, R, t, X, loss, f_scale, q=None, max_iter=40):
         if not improved:
             break
         rel = (cost - cost_new) / max(cost, 1e-300)
-        R, t, X = R_new, t_new, X_new
+        R, t, X, r, Jp, Jx, cost, w = R_new, t_new, X_new, r_new, Jp_new, Jx_new, cost_new, w_new
         lam = max(lam / 10.0, 1e-9)
-        r, Jp, Jx = prob.residuals(R, t, X, jacobian=True)
-        cost, w = cost_of(r)
-        # converged: steps far below the accuracy sought (1e-5 mm; 1e-8 rad ≈ 1e-5 mm at 1 m)
-        small = (np.abs(dp[:, :3]).max(initial=0.0) < 1e-8 and np.abs(dp[:, 3:]).max(initial=0.0) < 1e-5
-                 and np.abs(dx).max(initial=0.0) < 1e-5)
-        if rel < 1e-9 or small:
+        small = (np.abs(dp[:, :3]).max(initial=0.0) < 1e-3 * tol_mm
+                 and np.abs(dp[:, 3:]).max(initial=0.0) < tol_mm and np.abs(dx).max(initial=0.0) < tol_mm)
+        if rel < 1e-12 or small:
             break
     return R, t, X, r, Jp, Jx, w
 
@@ -320,13 +320,14 @@ def _pnp(camera: CameraModel, obj, uv, threshold_px):
 
 def adjust(camera: CameraModel, detections: list[ImageDetections], layout: TargetLayout,
            cell: CellNominal, cell_surface: CellCrossing | None = None, loss: str = "soft_l1",
-           f_scale_px: float = 0.5, min_control_markers: int = 4, max_image_rms_px: float = 2.0,
+           f_scale_px: float | None = None, min_control_markers: int = 4, max_image_rms_px: float = 2.0,
            outlier_sigma: float = 6.0, margin_mm: float = 3.0,
            per_marker_variance: bool = True) -> BundleResult:
     """Orient every image and measure the cell stickers' corners against the control targets.
 
     ``detections[i]`` is image i (poses, ``dropped`` and the per-image dicts are keyed by that
-    position). ``cell_surface(centre, points) → mask`` replaces the nominal-cylinder line-of-sight
+    position). ``loss`` is one of ``LOSSES``, bending at ``f_scale_px`` (None: 0.5 px for the
+    first round, then twice the robust σ of the residuals). ``cell_surface(centre, points) → mask`` replaces the nominal-cylinder line-of-sight
     test (``nominal_cell_crossing``). An image with fewer than ``min_control_markers`` control
     markers is oriented by resection on the tie points, or dropped with a reason. Observations
     farther than ``outlier_sigma`` σ (and 1 px) from their projection are rejected; an image whose
@@ -475,6 +476,8 @@ def adjust(camera: CameraModel, detections: list[ImageDetections], layout: Targe
     # ---- adjust; reject outliers and diverged images; repeat ----
     use = ~refracted
     n_outliers = 0
+    high_rms = ""
+    f_scale = 0.5 if f_scale_px is None else f_scale_px
     max_rounds = 5
     for round_ in range(max_rounds):
         oriented = np.array([p is not None for p in poses])
@@ -501,12 +504,17 @@ def adjust(camera: CameraModel, detections: list[ImageDetections], layout: Targe
         prob = _Problem(camera, img_map[img[use]], p_pt, uv[use], len(imgs), known, len(tie_used))
         R = np.stack([poses[i].R for i in imgs])
         t = np.stack([poses[i].t for i in imgs])
-        R, t, X, r, Jp, Jx, w = _solve(prob, R, t, X0[tie_used], loss, f_scale_px)
+        # rounds that only find outliers need not converge as tightly as the last one
+        R, t, X, r, Jp, Jx, w = _solve(prob, R, t, X0[tie_used], loss, f_scale, max_iter=4,
+                                       tol_mm=1e-3)
         for k, i in enumerate(imgs):
             poses[i] = Pose(R=R[k], t=t[k])
         X0[tie_used] = X
         e = np.linalg.norm(r, axis=1)
         sigma_robust = np.median(e) / np.sqrt(2 * np.log(2.0))    # Rayleigh median → σ
+        if f_scale_px is None:
+            # detection errors are heavy-tailed: the loss bends at 2 σ of the inliers
+            f_scale = max(2.0 * sigma_robust, 0.02)
         bad = e > max(outlier_sigma * sigma_robust, 1.0)
         # judge each image on its inliers: a few gross outliers are rejected, not the image
         cnt = np.bincount(prob.img, minlength=len(imgs))
@@ -514,6 +522,12 @@ def adjust(camera: CameraModel, detections: list[ImageDetections], layout: Targe
         good_sq = np.bincount(prob.img, np.where(bad, 0.0, e * e), len(imgs))
         img_rms = np.sqrt(good_sq / np.maximum(cnt - n_bad, 1))
         diverged = (img_rms > max_image_rms_px) | (n_bad > 0.5 * cnt)
+        if diverged.sum() > 0.5 * len(imgs):
+            # most images at once is not one bad image but a bad model: report it, drop none
+            high_rms = (f"high_rms: {int(diverged.sum())} of {len(imgs)} images have a reprojection "
+                        f"RMS above {max_image_rms_px} px (median {np.median(img_rms):.2f} px): check "
+                        "the camera file against these photos, the target layout and the cell")
+            diverged[:] = False
         if not bad.any() and not diverged.any():
             break
         if round_ == max_rounds - 1:
@@ -526,6 +540,8 @@ def adjust(camera: CameraModel, detections: list[ImageDetections], layout: Targe
             poses[imgs[k]] = None
         n_outliers += int(bad.sum())
         use[np.flatnonzero(use)[bad]] = False
+    if high_rms:
+        warnings.append(high_rms)
     if n_outliers:
         warnings.append(f"outliers: {n_outliers} in-air observation(s) rejected "
                         f"(> {outlier_sigma} σ and > 1 px)")
@@ -535,14 +551,12 @@ def adjust(camera: CameraModel, detections: list[ImageDetections], layout: Targe
     tie_of = tie_used[prob.pt.clip(0)] if len(tie_used) else np.zeros(len(prob.pt), int)
     marker = np.where(prob.pt < 0, (-prob.pt - 1) // 4, len(ctrl_ids) + tie_of // 4)
     n_params = 3.0 * np.bincount(len(ctrl_ids) + tie_used // 4, minlength=len(ctrl_ids) + len(sticker_ids))
-    q = np.ones((len(r), 2))
-    for _ in range(2 if per_marker_variance else 0):
-        q = _marker_weights(r, w / q, marker, n_params)      # w / q: the loss's own weights
-        R, t, X, r, Jp, Jx, w = _solve(prob, R, t, X, loss, f_scale_px, q=q)
+    q = _marker_weights(r, w, marker, n_params) if per_marker_variance else None
+    R, t, X, r, Jp, Jx, w = _solve(prob, R, t, X, loss, f_scale, q=q)
     for k, i in enumerate(imgs):
         poses[i] = Pose(R=R[k], t=t[k])
     sigma_sq, pose_sigma, tie_points, tie_sigma = _covariance(
-        prob, R, t, X, r, Jp, Jx, w, imgs, [tie_keys[j] for j in tie_used])
+        prob, R, t, X, r, Jp, Jx, w, imgs, [tie_keys[j] for j in tie_used], q)
     seen = {tie_keys[j][0] for j in np.unique(pt[~is_ctrl])}
     unresolved = sorted(seen - {tie_keys[j][0] for j in tie_used})
     if unresolved:
@@ -602,13 +616,16 @@ def _wall_guess(poses, rays_img, rays_pt, norm_xy, cell: CellNominal, m):
     return out
 
 
-def _covariance(prob: _Problem, R, t, X, r, Jp, Jx, w, imgs, keys):
+def _covariance(prob: _Problem, R, t, X, r, Jp, Jx, w, imgs, keys, q=None):
     """σ₀², pose σ (centre mm, rotation °) and tie points with σ, from (JᵀWJ)⁻¹ σ₀² with the
-    points Schur-eliminated: Cov(X_k, X_l) = δ_kl V_k⁻¹ + H_kᵀ S⁻¹ H_l, H = W V⁻¹."""
+    points Schur-eliminated: Cov(X_k, X_l) = δ_kl V_k⁻¹ + H_kᵀ S⁻¹ H_l, H = W V⁻¹. ``q``: the
+    observations' relative weights (variances), ``w``: those times the loss's weights."""
     U, Wb, V, _, _ = prob.normal_equations(r, Jp, Jx, w)
     n, m = prob.n_img, prob.n_free
     dof = 2 * len(r) - 6 * n - 3 * m
-    sigma_sq = float(np.sum(w * r * r) / max(dof, 1))
+    # σ₀² from the full scatter of the (variance-weighted) residuals that survived the outlier
+    # test: the loss's down-weighting of the tails would understate it
+    sigma_sq = float(np.sum((np.ones_like(r) if q is None else q) * r * r) / max(dof, 1))
     Vinv = np.linalg.inv(V) if m else np.zeros((0, 3, 3))
     S = prob.schur(U, Wb, Vinv)
     L = cholesky(S, lower=True)
@@ -624,7 +641,7 @@ def _covariance(prob: _Problem, R, t, X, r, Jp, Jx, w, imgs, keys):
     tie_sigma: dict[str, np.ndarray] = {}
     if not m:
         return sigma_sq, pose_sigma, tie_points, tie_sigma
-    Hm = prob.dense(np.einsum("nij,njk->nik", Wb, Vinv[prob.fp])).reshape(6 * n, m, 3)
+    Hm = prob.dense(Wb @ Vinv[prob.fp]).reshape(6 * n, m, 3)
     # a sticker's centre: the mean of its four corners (a chord-plane point, ~sagitta inside
     # the wall), its σ with the corners' correlations
     by_marker: dict[int, list[int]] = {}

@@ -12,11 +12,14 @@ a quadratic along their chord (a marker on the curved, refracted membrane has bo
 straight-line fit would move its corners by a fraction of the sagitta).
 
 ChArUco membrane corners: each inner chessboard corner touches two diagonal marker squares. The
-corner is predicted from the homography of those two markers' eight refined corners (local only:
-the sheet is curved and refracted, so no global planar fit), and then refined as the crossing of
-the two chessboard edges through it, each fitted over both sides of the corner. A corner whose
-two markers disagree about it, or whose neighbourhood is too foreshortened for the edge windows
-(near the silhouette), is dropped and counted in ``warnings``.
+corner is predicted from the homography of those two markers' eight refined corners, or of the
+one marker's four when only one is seen (local only: the sheet is curved and refracted, so no
+global planar fit), and refined as the crossing of the two chessboard edges through it, each
+fitted over both sides of the corner: as one smooth quadratic, or as two quadratics meeting at the
+corner when an F-test says the edge is folded there (a shear band). A corner is dropped, and
+counted in ``warnings``, when its two markers disagree about it, its neighbourhood is too
+foreshortened for the edge windows (near the silhouette), an edge fit fails (occlusion), or one
+half-edge fitted on its own misses the corner (a step in the sheet right next to it).
 
 Pixels follow OpenCV: the centre of the top-left pixel is (0, 0). A marker's measured point is
 the intersection of its refined corners' diagonals (the chord-plane bias of a marker on a curved
@@ -34,7 +37,7 @@ from recon.observations import ImageDetections
 from recon.targets import TargetLayout
 
 DETECT_MAX_SIDE_PX = 2600    # images with a longer side are detected at half size, refined at full
-HW_MIN, HW_MAX = 1, 6        # half-width (px) of the windows across an edge
+HW_MIN, HW_MAX = 1, 5        # half-width (px) of the windows across an edge
 XC_NARROW_PX = 4.0           # X-corners with less white margin (px) get 1-px windows: only
                              # trusted where seen nearly square-on
 EDGE_FIT_MAX_RMS_PX = 0.25   # an edge whose fit residual is worse is occluded or not an edge
@@ -310,13 +313,16 @@ def _fit_curves(p, grp, n_grp, origin, t_hat, n_hat, scale, kind, split=None, mi
     kind = np.where((kind == QUAD) & (total < 12), LINE, kind)
     cols = _COLUMNS[kind]
     keep = np.ones(len(u), bool)
-    pairs = [(i, j) for i in range(5) for j in range(i, 5)]
+    used = np.nonzero(cols.any(0))[0]
+    pairs = [(i, j) for i in used for j in used if j >= i]
     for it in range(n_iter + 1):
         w = keep.astype(float)
         A = np.zeros((n_grp, 5, 5))
         for i, j in pairs:
             A[:, i, j] = A[:, j, i] = np.bincount(grp, w * phi[:, i] * phi[:, j], n_grp)
-        b = np.stack([np.bincount(grp, w * n * phi[:, i], n_grp) for i in range(5)], -1)
+        b = np.zeros((n_grp, 5))
+        for i in used:
+            b[:, i] = np.bincount(grp, w * n * phi[:, i], n_grp)
         mask = cols[:, :, None] & cols[:, None, :]
         A = np.where(mask, A, 0.0) + np.eye(5) * (~cols)[:, None, :]
         b = np.where(cols, b, 0.0)
@@ -330,15 +336,12 @@ def _fit_curves(p, grp, n_grp, origin, t_hat, n_hat, scale, kind, split=None, mi
         r = n - np.einsum("ij,ij->i", phi, coef[grp])
         if it == n_iter:
             break
-        # per-group median absolute residual over the kept points (kept ones sort first)
-        ar = np.where(keep, np.abs(r), np.inf)
-        order = np.lexsort((ar, grp))
-        first = np.searchsorted(grp[order], np.arange(n_grp))
-        icnt = cnt.astype(np.int64)
-        mid = np.clip(first + icnt // 2, 0, max(len(order) - 1, 0))
-        mad = np.where(icnt > 0, ar[order][mid], 0.0) if len(order) else np.zeros(n_grp)
-        thr = np.maximum(3.5 * 1.4826 * mad, 0.05)
-        keep = np.abs(r) <= thr[grp]
+        # sigma clipping, sigma from the kept points' mean absolute residual
+        sigma = 1.2533 * np.bincount(grp, w * np.abs(r), n_grp) / np.maximum(cnt, 1.0)
+        new_keep = np.abs(r) <= np.maximum(3.5 * sigma, 0.05)[grp]
+        if np.array_equal(new_keep, keep):
+            break
+        keep = new_keep
     w = keep.astype(float)
     cnt = np.bincount(grp, w, n_grp)
     rss = np.bincount(grp, w * r * r, n_grp)
@@ -365,10 +368,6 @@ def _intersect(p0, c1: _Curves, c2: _Curves, n_iter=12):
         if np.all(~np.isfinite(step) | (np.abs(step) < 1e-7)):
             break
     return p
-
-
-def _cross(u, v):
-    return u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
 
 
 def _frame(a, b):
@@ -480,10 +479,14 @@ def _jacobian(Hm, x):
 
 @dataclass(frozen=True)
 class CornerStats:
-    predicted: int        # corners with both diagonal markers detected
+    """What happened to the board corners of one image."""
+
+    predicted: int        # corners with at least one of their two diagonal markers detected
     unreliable: int       # dropped: the local prediction is not trustworthy
-    failed: int           # dropped: the edge-crossing refinement failed (occluded, blurred)
-    folded: int = 0       # kept, with an edge folded at the corner (shear band)
+    failed: int = 0       # dropped: the edge-crossing refinement failed (occluded, blurred)
+    stepped: int = 0      # dropped: an edge steps right next to the corner (shear band)
+    folded: int = 0       # kept, with an edge folded at the corner
+    single: int = 0       # kept, predicted from one marker (the other not detected)
 
 
 def refine_charuco_corners(img: np.ndarray, board: _Board, markers: dict[int, np.ndarray]):
@@ -528,7 +531,7 @@ def refine_charuco_corners(img: np.ndarray, board: _Board, markers: dict[int, np
     n_unreliable = int((~reliable).sum())
     cand, Hm, p0, J, sv, margin_px = (x[reliable] for x in (cand, Hm, p0, J, sv, margin_px))
     cmm = board.corners_mm[cand]
-    n_pair = int(pair[reliable].sum())
+    pair = pair[reliable]
     K = len(cand)
     if K == 0:
         return np.zeros(0, int), np.zeros((0, 2)), CornerStats(len(reliable), n_unreliable, 0)
@@ -581,7 +584,7 @@ def refine_charuco_corners(img: np.ndarray, board: _Board, markers: dict[int, np
     half_cnt = np.bincount(seg[ok], None, 4 * K).reshape(K, 2, 2)
     fine = good[0::2] & good[1::2] & (half_cnt >= 3).all((1, 2)) & np.isfinite(p).all(1)
     fine &= np.linalg.norm(p - p0, axis=1) <= np.maximum(2.0, 0.1 * s * sv[:, 1])
-    folded = int((use_k.reshape(K, 2).any(1) & fine).sum())
+    n_failed = int((~fine).sum())
     # each half-edge on its own must pass through the corner: a step in an edge right next to
     # the corner (a shear band) is invisible to the whole-edge fits above
     ht, hn, hl = _frame(a, b)
@@ -595,7 +598,8 @@ def refine_charuco_corners(img: np.ndarray, board: _Board, markers: dict[int, np
     off = (np.abs(f_h) > np.maximum(STEP_SIGMAS * sd_h, STEP_MIN_PX)) & good_h
     stepped = off.reshape(K, 4).any(1) & fine
     fine &= ~stepped
-    stats = CornerStats(len(reliable), n_unreliable, int((~fine).sum()), folded)
+    stats = CornerStats(len(reliable), n_unreliable, n_failed, int(stepped.sum()),
+                        int((use_k.reshape(K, 2).any(1) & fine).sum()), int((fine & ~pair).sum()))
     return cand[fine].astype(int), p[fine], stats
 
 
@@ -662,6 +666,9 @@ def detect_image(image: np.ndarray, layout: TargetLayout, image_index: int = 0) 
         if st.failed:
             warnings.append(f"{st.failed} of {st.predicted} board corners dropped: X-corner "
                             "edge fit failed (occluded, blurred or too foreshortened)")
+        if st.stepped:
+            warnings.append(f"{st.stepped} of {st.predicted} board corners dropped: an edge "
+                            "steps next to the corner (shear band?)")
     h, w = gray.shape
     return ImageDetections(image_index=image_index, width=w, height=h, marker_ids=m_ids,
                            marker_corners=m_corners, marker_centres=diagonal_centres(m_corners),

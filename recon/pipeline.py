@@ -32,8 +32,10 @@ class ReconstructionError(ValueError):
 class ReconOptions:
     refine: bool = True              # reprojection refinement through the cell after Eq. 28
     min_rays: int = 3
-    max_point_rms_px: float = 1.5    # a water point whose sightings disagree more is rejected
-    volume_samples: int = 12         # Monte Carlo draws of the points for the volume's σ
+    max_point_rms_px: float = 1.0    # a water point whose sightings disagree more is rejected
+    outlier_sigma: float = 4.0       # sightings beyond this many robust σ of all residuals …
+    outlier_floor_px: float = 0.25   # … and beyond this many px are rejected before the final fit
+    volume_samples: int = 5          # Monte Carlo draws of the points for the volume's σ
     seed: int = 0
 
 
@@ -140,15 +142,30 @@ def reconstruct(detections: list[ImageDetections], camera: CameraModel, layout: 
     rms = np.full(len(keys), np.nan)
     if options.refine:
         t = time.perf_counter()
-        ok = np.isfinite(X).all(1)
-        use = ok[pid]
-        ref = refine_through_cell(np.where(ok[:, None], X, 0.0), img[use], pid[use], uv[use], camera,
-                                  [p if p is not None else Pose(np.eye(3), np.zeros(3)) for p in bundle.poses],
-                                  cell, ns, min_rays=options.min_rays)
-        good = ok & np.isfinite(ref.points).all(1)
+        poses = [p if p is not None else Pose(np.eye(3), np.zeros(3)) for p in bundle.poses]
+        keep = np.isfinite(X).all(1)[pid]
+        for round_ in range(2):
+            ok = np.isfinite(X).all(1)
+            ref = refine_through_cell(np.where(ok[:, None], X, 0.0), img[keep], pid[keep], uv[keep],
+                                      camera, poses, cell, ns, min_rays=options.min_rays)
+            if round_ == 1:
+                break
+            # reject sightings far off their point's reprojection (partly hidden or grazing
+            # targets), then refine again from the first solution
+            res = np.linalg.norm(ref.residuals_px, axis=1)
+            sigma0 = float(np.nanmedian(res)) * 1.4826 if np.isfinite(res).any() else 0.0
+            bad = np.isfinite(res) & (res > max(options.outlier_sigma * sigma0, options.outlier_floor_px))
+            idx = np.flatnonzero(keep)
+            keep[idx[bad]] = False
+            X = ref.points
+            if not bad.any():
+                break
+        n_rejected = int(np.flatnonzero(~keep).size)
+        good = np.isfinite(ref.points).all(1)
         X = np.where(good[:, None], ref.points, np.nan)
         sigma, rms = ref.sigma, ref.rms_px
         timings["refine"] = time.perf_counter() - t
+        say(f"refined through the cell; {n_rejected} sightings rejected as outliers")
     unresolved: dict[str, str] = {}
     for k, key in enumerate(keys):
         if not np.isfinite(X[k]).all():

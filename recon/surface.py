@@ -15,7 +15,10 @@ Membrane thickness: incompressible, ``t = t0 / (λθ λz)`` (normal thickness), 
   ``SurfaceModel.soil_radius``).
 - λz = (ds/dZ) · √(1 + r_s²): meridional stretch, ds/dZ from a smooth fit of the targets'
   heights s against their layout heights Z on the unstretched membrane (ring heights or sheet
-  rows), so no target spacing is assumed.
+  rows), anchored at Z = 0 and Z = H0 on the end faces (the platens hold the membrane). The
+  shell's volume ∫∫ t·sec·r dθ ds then equals 2π R0 t0 H0, the unstretched membrane's, however
+  the stretch is distributed: the volume depends on t0 and R0, not on the local λz (which only
+  shapes the sections).
 The soil surface is then ``r_in = r_out − t · sec`` at the same (θ, s), sec = 1 / (n · e_r): the
 radial distance between two surfaces a normal distance t apart.
 
@@ -32,6 +35,11 @@ Marker centres (the intersection of the imaged corners' diagonals) lie on the co
 plane, a sagitta ½(κ_w a² + κ_h b²) inside a curved surface (~0.13 mm for a 6 mm marker on a
 36 mm radius): ``marker_centre_to_surface`` moves them out along the normal; fit_surface iterates
 it with the fitted surface's curvature, for an ArUco membrane and for the platen rings.
+
+Shear bands: a band narrower than the rows' spacing (the simulated sand: 4 mm wide, rows 9–12
+mm apart) cannot be resolved by a smooth surface; at 0.6 mm slip that limits the volume to
+~±0.007 % from exact points. Given the band's plane (``shear_band``: e.g. from local strains),
+a smooth step of the horizontal slip is added and the error drops to ~0.004 %.
 
 Volume: ∫∫ r_in²/2 dθ ds between the end planes, Gauss–Legendre per knot interval in s and the
 periodic trapezoid rule in θ (exact for the Fourier order), plus the wedge of an end plane that
@@ -188,6 +196,22 @@ def _evaluate(theta, s, knots, M, coef, ds=0, dth=0) -> np.ndarray:
     return np.einsum("if,if->i", B @ C, F).reshape(theta.shape)
 
 
+def _smooth_step(x: np.ndarray) -> np.ndarray:
+    t = np.clip(0.5 * (x + 1.0), 0.0, 1.0)
+    return t * t * t * (t * (6 * t - 15) + 10)
+
+
+def _band_columns(theta, s, rho, band) -> np.ndarray:
+    """Radial effect of a horizontal slip (x, y) of the soil above the plane
+    s = s0 + gx·x + gy·y, across a band of the given half width: S(d/w)·(cos θ, sin θ)."""
+    s0, gx, gy, w = band
+    theta, s, rho = np.broadcast_arrays(*(np.asarray(v, float) for v in (theta, s, rho)))
+    c, sn = np.cos(theta), np.sin(theta)
+    dist = (s - s0 - rho * (gx * c + gy * sn)) / np.sqrt(1.0 + gx * gx + gy * gy)
+    S = _smooth_step(dist / w)
+    return np.stack([S * c, S * sn], axis=-1)
+
+
 def _knots(lo: float, hi: float, n_intervals: int) -> np.ndarray:
     inner = np.linspace(lo, hi, n_intervals + 1)
     return np.concatenate([[lo] * 3, inner, [hi] * 3])
@@ -216,6 +240,8 @@ class SurfaceModel:
     top: EndFace
     R0_mm: float                # reference (unstretched inner) radius of the membrane
     t0_mm: float                # unstretched membrane thickness
+    band: tuple[float, float, float, float] | None = None   # shear band (s0, gx, gy, half width)
+    band_coef: tuple[float, float] = (0.0, 0.0)              # horizontal slip (x, y) of the part above
 
     # frame
     def to_frame(self, X: np.ndarray):
@@ -247,7 +273,14 @@ class SurfaceModel:
 
     # surfaces
     def outer_radius(self, theta, s, ds: int = 0, dth: int = 0) -> np.ndarray:
-        return _evaluate(theta, s, self.knots, self.order, self.coef, ds, dth)
+        """Outer membrane radius, or a derivative of its smooth part (the shear band's step is
+        left out of derivatives: they serve the thickness and the marker correction, where the
+        band's sharp transition is not resolved by the targets anyway)."""
+        r = _evaluate(theta, s, self.knots, self.order, self.coef, ds, dth)
+        if self.band is None or ds or dth:
+            return r
+        cols = _band_columns(theta, s, self.R0_mm + self.t0_mm, self.band)
+        return r + cols @ np.asarray(self.band_coef)
 
     def axial_stretch(self, theta, s) -> np.ndarray:
         """ds/dZ: axis length per unit layout height of the membrane's material."""
@@ -362,7 +395,8 @@ def fit_surface(points: dict[str, np.ndarray], layout: TargetLayout, specimen: S
                 smoothing: float = 1e-3, end_weight: float = 10.0,
                 end_radius_offset_mm: float | None = None, iterations: int = 3,
                 outlier_mm: float = 0.25, s_intervals: int | None = None,
-                membrane_anchored: bool = True, map_resolution: float = 0.34, knot_offset: int = 0,
+                membrane_anchored: bool = True, spare_rows: int = 1,
+                shear_band: tuple[np.ndarray, np.ndarray, float] | None = None,
                 ) -> tuple[SurfaceModel, SurfaceResult]:
     """Fit the membrane surface to 3D target points (global mm) and integrate the soil volume.
 
@@ -374,6 +408,11 @@ def fit_surface(points: dict[str, np.ndarray], layout: TargetLayout, specimen: S
     ``smoothing``: weight of the surface's bending energy relative to the data (dimensionless,
     per unit area). ``end_weight``: weight of the platen-radius rows. ``outlier_mm``: points
     farther than this (and than 6 robust σ) from the first fit are left out and named.
+    ``s_intervals``: B-spline intervals along the axis (default: rows − 1, knots at the rows).
+    ``membrane_anchored``: the membrane's layout heights 0 and H0 stay at the end faces.
+    ``shear_band``: (point, unit normal, half width), global mm, of a known shear band (e.g. from
+    the local strains): adds a smooth step of the soil's horizontal slip across it to the
+    surface, which the targets' row spacing cannot resolve on its own (see the module notes).
     """
     warnings: list[str] = []
     targets = membrane_targets(layout)
@@ -408,7 +447,9 @@ def fit_surface(points: dict[str, np.ndarray], layout: TargetLayout, specimen: S
     frame = SurfaceModel(a, d, e1, e2, np.zeros(8), 0, np.zeros(4), np.zeros(8), 0, np.zeros(4),
                          None, None, R0, t0)  # type: ignore[arg-type]
     theta, s, rho = frame.to_frame(P_raw)
-    rows_s = np.unique(np.round(Z, 3))
+    # rows that set the knots: the chessboard corners' when there are any (ChArUco markers sit
+    # between them and, uncorrected, would make the surface zig-zag by their sagitta)
+    rows_s = np.unique(np.round(Z[~is_marker] if (~is_marker).sum() >= 12 else Z, 3))
     spacing = float(np.median(np.diff(rows_s))) if len(rows_s) > 1 else float(np.ptp(s))
     map_M = min(2, fourier_order or 2)
     if bottom is None:   # the global frame's origin is the nominal pedestal face centre
@@ -432,19 +473,23 @@ def fit_surface(points: dict[str, np.ndarray], layout: TargetLayout, specimen: S
     # knots follow the data rows: interior knots at evenly spaced fractional row indices, so
     # that no interval is empty; n_rows − 1 intervals interpolate in s (not-a-knot-like)
     row_s = np.array([np.mean(s[np.isclose(Z, z, atol=1e-3)]) for z in rows_s])
-    n_int = s_intervals or max(2, len(rows_s) - 1 + knot_offset)
+    if not np.all(np.diff(row_s) > 0):
+        raise ValueError("surface fit: the membrane rows are not in order along the axis: "
+                         "check the layout (ring heights, sheet orientation)")
+    n_int = s_intervals or max(2, len(rows_s) - 1 - spare_rows)
     inner = np.interp(np.linspace(0, len(rows_s) - 1, n_int + 1)[1:-1], np.arange(len(rows_s)), row_s)
     knots = np.concatenate([[s_lo] * 4, inner, [s_hi] * 4])
     if fourier_order is None:
+        # columns of points (the sheet's seam has none): keep ≥ 2 spare for the residuals
         columns = (layout.membrane_aruco.columns if layout.membrane_style == "aruco"
-                   else layout.membrane_charuco.squares_x)
-        fourier_order = max(2, columns // 2 - 1)
+                   else layout.membrane_charuco.squares_x - 1)
+        fourier_order = max(2, (columns - 3) // 2)
     M = fourier_order
 
     # material map Z(θ, s), for ds/dZ; anchored: layout height 0 at the pedestal face and H0 at
     # the cap face (the membrane is held by the platens), which makes the membrane shell's volume
     # that of the unstretched membrane whatever the stretch distribution
-    map_knots = _knots(s_lo, s_hi, max(1, int(round(n_int * map_resolution))))
+    map_knots = _knots(s_lo, s_hi, max(1, int(round(n_int / 3))))
     A_map, z_map = _design(theta, s, map_knots, map_M), Z
     if membrane_anchored:
         th_a = np.arange(4 * map_M + 4) * (2 * np.pi / (4 * map_M + 4))
@@ -475,6 +520,11 @@ def fit_surface(points: dict[str, np.ndarray], layout: TargetLayout, specimen: S
                  + D_tt.T @ (wq[:, None] * D_tt))
 
     keep = np.ones(len(mem), bool)
+    band = None
+    if shear_band is not None:      # plane (point, normal) and half width, global → s = s0 + gx x + gy y
+        bp, bn, bw = np.asarray(shear_band[0], float), np.asarray(shear_band[1], float), float(shear_band[2])
+        nf = np.array([bn @ e1, bn @ e2, bn @ d])
+        band = ((bp - a) @ bn / nf[2], -nf[0] / nf[2], -nf[1] / nf[2], bw)
     P = P_raw.copy()
     model = None
     for it in range(max(1, iterations)):
@@ -487,6 +537,8 @@ def fit_surface(points: dict[str, np.ndarray], layout: TargetLayout, specimen: S
                                                     dsz * gs, kN / gs ** 2)
         theta, s, rho = frame.to_frame(P)
         A = _design(theta, s, knots, M)
+        if band is not None:
+            A = np.hstack([A, _band_columns(theta, s, R0 + t0, band)])
         rows_c, rhs_c = [], []
         for face in (bottom, top):
             sc, _ = frame.end_plane_s(face, th_c, R0)
@@ -504,16 +556,20 @@ def fit_surface(points: dict[str, np.ndarray], layout: TargetLayout, specimen: S
                 lam_ax = model.axial_stretch(th_c, sc)
             lam_z = lam_ax * np.sqrt(1 + r_s ** 2)
             t_end = t0 * R0 / (r_in * lam_z)
-            rows_c.append(_design(th_c, sc, knots, M))
+            C = _design(th_c, sc, knots, M)
+            rows_c.append(C if band is None else np.hstack([C, np.zeros((len(C), 2))]))
             rhs_c.append(r_in + t_end * np.sqrt(1 + r_s ** 2))
         wc = np.sqrt(end_weight * keep.sum() / (len(rows_s) * n_c))   # ≈ end_weight rows of data
         Ak = A[keep]
-        lhs = Ak.T @ Ak + Pen + wc ** 2 * sum(C.T @ C for C in rows_c)
+        PenB = Pen if band is None else np.pad(Pen, ((0, 2), (0, 2)))
+        lhs = Ak.T @ Ak + PenB + wc ** 2 * sum(C.T @ C for C in rows_c)
         rhs = Ak.T @ rho[keep] + wc ** 2 * sum(C.T @ r for C, r in zip(rows_c, rhs_c))
-        coef = np.linalg.solve(lhs, rhs)
+        sol = np.linalg.solve(lhs, rhs)
+        coef = sol[:Pen.shape[0]]
         model = SurfaceModel(a, d, e1, e2, knots, M, coef, map_knots, map_M, map_coef,
-                             bottom, top, R0, t0)
-        res = rho - A @ coef
+                             bottom, top, R0, t0, band,
+                             (0.0, 0.0) if band is None else tuple(map(float, sol[-2:])))
+        res = rho - A @ sol
         if it == 0 and outlier_mm is not None:
             mad = 1.4826 * np.median(np.abs(res - np.median(res)))
             bad = np.abs(res) > max(outlier_mm, 6 * mad)
@@ -522,6 +578,12 @@ def fit_surface(points: dict[str, np.ndarray], layout: TargetLayout, specimen: S
                 warnings.append("left out of the surface fit (off the surface by > "
                                 f"{max(outlier_mm, 6 * mad):.2f} mm): "
                                 + ", ".join(f"{mem[i].key} ({res[i]:+.2f} mm)" for i in np.flatnonzero(bad)))
+    if model.band is not None:
+        s0, gx, gy, _ = model.band
+        dip = np.rad2deg(np.arctan(np.hypot(gx, gy)))
+        warnings.append(f"shear band modelled: plane at s = {s0:.1f} mm on the axis, dipping "
+                        f"{dip:.0f}° towards azimuth {np.rad2deg(np.arctan2(gy, gx)) % 360:.0f}°; "
+                        f"horizontal slip {np.hypot(*model.band_coef):.2f} mm")
     theta, s, rho = model.to_frame(P)
     n, *_ = model.outer_normal_curvature(theta, s)
     r_fit = model.outer_radius(theta, s)

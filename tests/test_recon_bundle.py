@@ -93,8 +93,7 @@ def synthetic_detections(layout, cam, poses, targets, cell, noise_px=NOISE_PX, s
         uv = cv2.projectPoints(corners.reshape(-1, 3), rvec, pose.t, cam.K, cam.dist)[0].reshape(-1, 4, 2)
         in_frame = ((uv > 5).all(axis=(1, 2)) & (uv[..., 0] < cam.width - 5).all(axis=1)
                     & (uv[..., 1] < cam.height - 5).all(axis=1))
-        clear = np.where(is_ctrl, facing > COS_MAX_VIEW, facing > COS_MAX_VIEW) & ~hidden & in_frame
-        keep = clear & ~through_cell
+        keep = (facing > COS_MAX_VIEW) & ~hidden & in_frame & ~through_cell
         if i in drop_control:
             keep &= ~is_ctrl
         uv = uv + rng.normal(0.0, noise_px, uv.shape)
@@ -206,6 +205,50 @@ def test_uncertainties_agree_with_the_observed_errors(synthetic_run):
 def test_speed_of_the_whole_step(synthetic_run):
     res, seconds, *_ = synthetic_run
     assert seconds < 2.0   # target ≤ 0.5 s on an idle machine; generous for a busy CI box
+
+
+def test_a_given_cell_surface_replaces_the_nominal_test():
+    world, cam, poses, targets, cell = _world_truth()
+    sub = list(range(0, 48, 4))
+    dets = synthetic_detections(world.layout, cam, [poses[i] for i in sub], targets, cell, seed=7,
+                                refracted_shift_px=15.0)
+
+    def true_cell(centre, points):     # the pipeline's fitted cell would do this; here: the truth
+        return _inside_cell(cell, _sight_samples(centre, np.asarray(points))).any(axis=0)
+
+    res = adjust(cam, dets, world.layout, nominal_cell(), cell_surface=true_cell)
+    assert res.excluded_refracted > 50 and res.rms_px < 0.09 and not res.dropped
+    calls = []
+
+    def nothing_crosses(centre, points):
+        calls.append(len(points))
+        return np.zeros(len(points), bool)
+
+    # a surface that lets everything through lets the displaced detections in: named, not silent
+    res = adjust(cam, dets, world.layout, nominal_cell(), cell_surface=nothing_crosses)
+    assert calls and res.excluded_refracted == 0
+    assert res.rms_px > 0.5 and any(w.startswith(("high_rms", "outliers")) for w in res.warnings)
+
+
+def test_markers_in_water_are_not_used():
+    world, cam, poses, targets, cell = _world_truth()
+    sub = list(range(0, 48, 4))
+    dets = synthetic_detections(world.layout, cam, [poses[i] for i in sub], targets, cell, seed=8)
+    base = adjust(cam, dets, world.layout, nominal_cell())
+    rng = np.random.default_rng(1)
+    L = world.layout
+    water = np.array([L.membrane.ids[0], L.membrane.ids[5], L.pedestal.ids[0], L.cap.ids[3], 999])
+    more = []
+    for d in dets:
+        junk = rng.uniform(100, 1000, (len(water), 4, 2))
+        more.append(ImageDetections(d.image_index, d.width, d.height,
+                                    np.concatenate([d.marker_ids, water]),
+                                    np.concatenate([d.marker_corners, junk]),
+                                    np.concatenate([d.marker_centres, junk.mean(axis=1)])))
+    res = adjust(cam, more, world.layout, nominal_cell())
+    assert res.n_observations == base.n_observations
+    assert res.tie_points.keys() == base.tie_points.keys()
+    assert not any(w.startswith("outliers") for w in res.warnings)
 
 
 def test_image_without_control_is_resected_on_the_stickers():

@@ -130,7 +130,8 @@ def test_barrel_volume_and_sections_match_the_closed_form(layout):
     assert res.z_top_mm - res.z_bottom_mm == pytest.approx(H, abs=1e-3)
     assert np.allclose(res.axis_dir, ROT[:, 2], atol=1e-6)
     z = res.section_z_mm - res.z_bottom_mm
-    assert np.allclose(res.section_area_mm2, barrel_section_area(z), rtol=2e-4)
+    # ≤ 0.1 mm² in 3960 mm²; the largest where the fit extrapolates over the end gaps
+    assert np.allclose(res.section_area_mm2, barrel_section_area(z), rtol=3e-4)
     assert res.fit_rms_mm < 0.01 and not res.warnings, res.warnings
     # the paper's faceted mesh through 12 (aruco) or 19 (charuco) points a row reads low
     assert -0.06 < res.faceted_volume_mm3 / V - 1 < -0.005
@@ -171,7 +172,7 @@ def test_noise_averages_out():
     pts = {k: p + rng.normal(0, 0.01, 3) for k, p in barrel_points(CHARUCO).items()}
     _, res = fit_surface(pts, CHARUCO, NO_MEMBRANE)
     assert abs(res.soil_volume_mm3 / barrel_volume() - 1) < 2e-4
-    assert 0.004 < res.fit_rms_mm < 0.012
+    assert 0.002 < res.fit_rms_mm < 0.012     # few spare degrees of freedom: below σ
 
 
 def test_soil_mesh_is_watertight_and_holds_the_volume():
@@ -196,36 +197,61 @@ def test_too_few_points_is_an_error():
 
 
 # ---- the simulated world: exact target points, membrane thickness ----------------------------
+def world_points(truth: dict) -> dict:
+    """Membrane/platen points as triangulation would give them: marker centres at the corners'
+    diagonals (on the chord plane), chessboard corners as they are."""
+    return {k: (np.array(t["point"]) if "point" in t else diagonals_centre(np.array(t["corners"])))
+            for k, t in truth.items() if t["group"] in ("membrane", "pedestal", "cap")}
+
+
+def sheared_world(style: str, displacement_mm: float):
+    from tests.fakes.clock import SimClock
+    from tests.fakes.world import default_world
+    clock = SimClock(speed=None)
+    w = default_world(clock=clock, layout=style)
+    w.set_pressure_target("cell", 100.0)
+    clock.advance(60.0)
+    w.set_platen_rate(1.0)
+    clock.advance(displacement_mm * 60.0)
+    w.set_platen_rate(0.0)
+    return w
+
+
 @pytest.mark.parametrize("style", ["charuco", "aruco"])
 def test_world_truth_points_give_the_true_soil_volume(style):
+    """Barrelled (1.6 mm), sheared (0.6 mm slip across a 4 mm band), 0.3 mm membrane."""
+    from tests.fakes.truth import target_truth
+    w = sheared_world(style, 6.0)
+    spec = w.specimen_geometry()
+    V = spec.soil_volume()
+    _, res = fit_surface(world_points(target_truth(w)), w.layout, SpecimenNominal())
+    assert res.z_top_mm - res.z_bottom_mm == pytest.approx(spec.height, abs=0.002)
+    assert np.allclose(res.axis_dir, spec.R[:, 2], atol=1e-6)
+    # the band is narrower than the rows' spacing: sampling limits the volume to ~0.007 %
+    assert abs(res.soil_volume_mm3 / V - 1) < 1e-4
+    # ... and with the band's plane known (here from the truth) the slip is modelled
+    band = (spec.to_global(spec.band_point[None])[0], spec.R @ spec.band_normal, spec.band_width)
+    _, res = fit_surface(world_points(target_truth(w)), w.layout, SpecimenNominal(), shear_band=band)
+    assert abs(res.soil_volume_mm3 / V - 1) < 5e-5
+
+
+def test_unsheared_world_is_exact():
     from tests.fakes.truth import target_truth
     from tests.fakes.world import default_world
-
-    w = default_world(layout=style)
-    truth = target_truth(w)
-    pts = {}
-    for k, t in truth.items():
-        if t["group"] in ("membrane", "pedestal", "cap"):
-            pts[k] = (np.array(t["point"]) if "point" in t
-                      else diagonals_centre(np.array(t["corners"])))   # as a detector sees it
-    spec = w.specimen_geometry()
-    _, res = fit_surface(pts, w.layout, SpecimenNominal())
-    assert abs(res.soil_volume_mm3 / spec.soil_volume() - 1) < 5e-5
-    assert res.z_top_mm - res.z_bottom_mm == pytest.approx(spec.height, abs=0.01)
+    w = default_world()
+    _, res = fit_surface(world_points(target_truth(w)), w.layout, SpecimenNominal())
+    assert abs(res.soil_volume_mm3 / w.specimen_geometry().soil_volume() - 1) < 1e-6
 
 
 # ---- rendered sets' truth (skipped without /tmp/ds) ------------------------------------------
-@pytest.mark.parametrize("name", ["charuco_q_d6", "aruco_q_d6", "charuco_q_d0"])
-def test_rendered_set_truth_points_give_the_true_soil_volume(name):
+@pytest.mark.parametrize("name,tol", [("charuco_q_d6", 1e-4), ("aruco_q_d6", 5e-5),
+                                      ("charuco_q_d0", 5e-5), ("charuco_h_d6", 1e-4),
+                                      ("aruco_h_d6", 5e-5)])
+def test_rendered_set_truth_points_give_the_true_soil_volume(name, tol):
     path = Path("/tmp/ds") / name / "truth.json"
     if not path.exists():
         pytest.skip(f"{path} not rendered")
     truth = json.loads(path.read_text())
-    style = truth["layout"]["membrane_style"]
-    pts = {}
-    for k, t in truth["targets"].items():
-        if t["group"] in ("membrane", "pedestal", "cap"):
-            pts[k] = (np.array(t["point"]) if "point" in t
-                      else diagonals_centre(np.array(t["corners"])))
-    _, res = fit_surface(pts, TargetLayout(membrane_style=style), SpecimenNominal())
-    assert abs(res.soil_volume_mm3 / truth["soil_volume_mm3"] - 1) < 5e-5
+    layout = TargetLayout(membrane_style=truth["layout"]["membrane_style"])
+    _, res = fit_surface(world_points(truth["targets"]), layout, SpecimenNominal())
+    assert abs(res.soil_volume_mm3 / truth["soil_volume_mm3"] - 1) < tol

@@ -17,14 +17,20 @@ Kinds (each fake's docstring says which it honours):
 
 Dropped connections and restarts are methods of each fake (``unplug``/``plug``,
 ``drop_connections``, ``restart``), because they act on the transport rather than on one reply.
+
+Also here: ``VirtualSerialPort`` (a pty behind a stable symlink), ``LinePacing`` (how long bytes
+take on a serial line, which a pty does not model) and ``OwnerCalls`` (hand work to the thread
+that owns a fake's file descriptors).
 """
 from __future__ import annotations
 
 import os
+import queue
+import termios
 import threading
 import tty
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 KINDS = ("delay", "no_reply", "garble", "exception", "busy", "hang")
 
@@ -104,6 +110,11 @@ class VirtualSerialPort:
         os.replace(tmp, self.path)
         self.master_fd, self._slave_fd = master, slave
 
+    def flush_input(self) -> None:
+        """Throw away what was written to the device side and not yet read."""
+        if self._slave_fd is not None:
+            termios.tcflush(self._slave_fd, termios.TCIFLUSH)
+
     def unplug(self) -> None:
         if os.path.lexists(self.path):
             os.unlink(self.path)
@@ -111,3 +122,71 @@ class VirtualSerialPort:
             if fd is not None:
                 os.close(fd)
         self.master_fd = self._slave_fd = None
+
+
+class LinePacing:
+    """The timing of a serial line, which a pty does not have (it passes bytes at once).
+
+    Each byte takes ``bits_per_byte`` bit times (start, 8 data, stop); a device starts its reply
+    ``turnaround_s`` after the request's last byte (it must parse it and fetch the values); on
+    Modbus RTU a frame ends with ``gap_chars`` character times of silence, which neither side
+    may break (a real receiver needs it to see the frame end).
+    """
+
+    def __init__(self, baudrate: int, bits_per_byte: int = 10, turnaround_s: float = 0.005,
+                 gap_chars: float = 0.0) -> None:
+        if baudrate <= 0:
+            raise ValueError(f"baud rate {baudrate}: expected > 0")
+        self.baudrate = baudrate
+        self.char_s = bits_per_byte / baudrate
+        self.turnaround_s = turnaround_s
+        self.gap_s = gap_chars * self.char_s
+
+    def wire_s(self, n_bytes: int) -> float:
+        return n_bytes * self.char_s
+
+
+class OwnerCalls:
+    """Run functions on the one thread that owns some file descriptors, and wait for them.
+
+    A fake's I/O thread selects on ``wake_fd`` besides its ports and calls ``run_pending()``
+    when it is readable; another thread's ``call(fn)`` returns once ``fn`` has run there (so no
+    fd is closed under a ``select``), re-raising what ``fn`` raised.
+    """
+
+    def __init__(self, owner: str) -> None:
+        self.owner = owner
+        self._queue: queue.Queue = queue.Queue()
+        self._wake_r, self._wake_w = os.pipe()
+
+    @property
+    def wake_fd(self) -> int:
+        return self._wake_r
+
+    def call(self, fn: Callable[[], Any], timeout_s: float = 5.0) -> None:
+        done = threading.Event()
+        box: dict[str, BaseException] = {}
+        self._queue.put((fn, done, box))
+        self.wake()
+        if not done.wait(timeout=timeout_s):
+            raise RuntimeError(f"{self.owner} did not act on the request within {timeout_s} s")
+        if "error" in box:
+            raise box["error"]
+
+    def wake(self) -> None:
+        os.write(self._wake_w, b"x")
+
+    def run_pending(self) -> None:
+        os.read(self._wake_r, 64)
+        while not self._queue.empty():
+            fn, done, box = self._queue.get()
+            try:
+                fn()
+            except BaseException as exc:  # noqa: BLE001 — handed to the caller
+                box["error"] = exc
+            finally:
+                done.set()
+
+    def close(self) -> None:
+        os.close(self._wake_r)
+        os.close(self._wake_w)

@@ -5,23 +5,29 @@ wrong template or reply pattern in a profile shows up as a failing test. The fra
 world's platen and reads the world's load; it keeps its own load tare and set speed, as a real
 frame's controller does.
 
-Faults honoured (``sim.faults``): delay, no_reply, garble — on commands that have a reply.
-``unplug()`` / ``plug()`` model a pulled USB cable; ``restart()`` a power cycle (the platen stops,
-tare and speed are forgotten).
+The pty passes bytes at once, so the frame keeps a real line's time itself (``LinePacing``):
+a command is taken when its last byte would have arrived at the frame's baud rate, the reply
+starts ``turnaround_s`` later and is handed over when its last byte would have gone out. The
+frame does one command at a time, in order, as a frame's controller does.
+
+Faults honoured (``sim.faults``): delay, no_reply, garble — on commands that have a reply. A
+delayed reply is worked out when the command arrives and sent late, so it carries the values of
+that moment. ``unplug()`` / ``plug()`` model a pulled USB cable; ``restart()`` a power cycle (the
+platen stops, tare and speed are forgotten).
 """
 from __future__ import annotations
 
 import os
-import queue
 import re
 import select
 import shutil
 import tempfile
 import threading
 import time
+from collections import deque
 from pathlib import Path
 
-from tests.fakes.faults import FaultPlan, VirtualSerialPort, garble
+from tests.fakes.faults import FaultPlan, LinePacing, OwnerCalls, VirtualSerialPort, garble
 
 _NUMBER = re.compile(r"[-+]?\d+(?:\.\d*)?(?:[eE][-+]?\d+)?")
 
@@ -32,6 +38,7 @@ class TiniusOlsenDialect:
     Write commands are not answered; unknown commands are ignored."""
 
     terminator = b"\r"
+    baudrate = 19200
 
     def handle(self, sim: "LoadFrameSim", cmd: str) -> str | None:
         w = sim.world
@@ -60,6 +67,7 @@ class ScpiDialect:
     HOLD, STOP, TARE:DISP, TARE:LOAD → "OK"; anything else → "ERR <code> <text>"."""
 
     terminator = b"\n"
+    baudrate = 115200
 
     def handle(self, sim: "LoadFrameSim", cmd: str) -> str | None:
         w = sim.world
@@ -99,12 +107,14 @@ class LoadFrameSim:
     """A simulated frame on a virtual serial port; ``path`` is what the driver opens."""
 
     def __init__(self, world, profile: str = "tinius-olsen-ascii",
-                 faults: FaultPlan | None = None) -> None:
+                 faults: FaultPlan | None = None, baudrate: int | None = None,
+                 turnaround_s: float = 0.005) -> None:
         if profile not in DIALECTS:
             raise ValueError(f"no simulated frame speaks {profile!r} (known: {', '.join(DIALECTS)})")
         self.world = world
         self.profile = profile
         self.dialect = DIALECTS[profile]()
+        self.pacing = LinePacing(baudrate or self.dialect.baudrate, turnaround_s=turnaround_s)
         self.faults = faults or FaultPlan()
         self.commands: list[str] = []   # every command received, in order
         self.unknown: list[str] = []
@@ -113,8 +123,7 @@ class LoadFrameSim:
         self.direction = 0
         self._dir = tempfile.mkdtemp(prefix="photosoil-frame-")
         self.port = VirtualSerialPort(Path(self._dir) / "ttyFRAME0")
-        self._requests: queue.Queue = queue.Queue()
-        self._wake_r, self._wake_w = os.pipe()
+        self._calls = OwnerCalls(f"the simulated frame ({profile})")
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name=f"frame-sim {profile}", daemon=True)
         self._thread.start()
@@ -125,10 +134,10 @@ class LoadFrameSim:
 
     # --- transport faults (run on the sim thread, which owns the fds) --------------------------
     def unplug(self) -> None:
-        self._request(self.port.unplug)
+        self._calls.call(self.port.unplug)
 
     def plug(self) -> None:
-        self._request(self.port.plug)
+        self._calls.call(self.port.plug)
 
     def restart(self) -> None:
         def power_cycle() -> None:
@@ -136,17 +145,16 @@ class LoadFrameSim:
             self.tare_kN, self.speed_mm_per_min, self.direction = 0.0, 0.0, 0
             self.world.set_platen_rate(0.0)
             self.port.plug()
-        self._request(power_cycle)
+        self._calls.call(power_cycle)
 
     def close(self) -> None:
         if self._stop.is_set():
             return
         self._stop.set()
-        os.write(self._wake_w, b"x")
+        self._calls.wake()
         self._thread.join(timeout=5)
         self.port.unplug()
-        os.close(self._wake_r)
-        os.close(self._wake_w)
+        self._calls.close()
         shutil.rmtree(self._dir, ignore_errors=True)
 
     def __enter__(self) -> "LoadFrameSim":
@@ -155,60 +163,67 @@ class LoadFrameSim:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def _request(self, fn) -> None:
-        done = threading.Event()
-        self._requests.put((fn, done))
-        os.write(self._wake_w, b"x")
-        if not done.wait(timeout=5):
-            raise RuntimeError("the simulated frame did not act on the request within 5 s")
-
     # --- the device loop ---------------------------------------------------------------------
     def _run(self) -> None:
-        inbuf = b""
-        pending: tuple[float, bytes] | None = None   # a delayed reply: (due, bytes)
-        term = self.dialect.terminator
+        term, pace = self.dialect.terminator, self.pacing
+        rx = b""                                   # received, not yet a whole command
+        rx_end = 0.0                               # when the last byte so far came off the wire
+        commands: deque[tuple[float, str]] = deque()  # whole commands, each with its arrival
+        reply: tuple[float, bytes] | None = None   # the reply going out: (all sent by, bytes)
+        busy_until = 0.0
         while not self._stop.is_set():
             fd = self.port.master_fd
-            timeout = 0.5 if pending is None else max(0.0, pending[0] - time.monotonic())
-            watch = [self._wake_r] + ([fd] if fd is not None else [])
+            if reply is not None:
+                due: float | None = reply[0]
+            elif commands:
+                due = max(commands[0][0], busy_until)
+            else:
+                due = None
+            timeout = 0.5 if due is None else max(0.0, due - time.monotonic())
+            watch = [self._calls.wake_fd] + ([fd] if fd is not None else [])
             ready, _, _ = select.select(watch, [], [], timeout)
-            if self._wake_r in ready:
-                os.read(self._wake_r, 64)
-                while not self._requests.empty():
-                    fn, done = self._requests.get()
-                    fn()
-                    inbuf, pending = b"", None
-                    done.set()
+            if self._calls.wake_fd in ready:
+                self._calls.run_pending()
+                rx, commands, reply = b"", deque(), None
                 continue
             if fd is None:
                 continue
-            if pending is not None and time.monotonic() >= pending[0]:
-                self._write(fd, pending[1])
-                pending = None
+            now = time.monotonic()
             if fd in ready:
                 try:
-                    inbuf += os.read(fd, 4096)
+                    data = os.read(fd, 4096)
                 except OSError:
-                    continue
-            while pending is None and term in inbuf:
-                line, inbuf = inbuf.split(term, 1)
-                pending = self._answer(fd, line.decode("ascii", errors="replace").strip())
+                    data = b""
+                rx_end = max(now, rx_end) + pace.wire_s(len(data))
+                rx += data
+                while term in rx:
+                    line, rx = rx.split(term, 1)
+                    arrived = rx_end - pace.wire_s(len(rx))
+                    commands.append((arrived, line.decode("ascii", errors="replace").strip()))
+            if reply is not None and now >= reply[0]:
+                self._write(fd, reply[1])
+                reply = None
+            if reply is None and commands and now >= max(commands[0][0], busy_until):
+                _, cmd = commands.popleft()
+                out, delay_s = self._answer(cmd)   # worked out now, whenever it is sent
+                start = now + pace.turnaround_s + delay_s
+                busy_until = now + pace.turnaround_s
+                if out is not None:
+                    reply = (start + pace.wire_s(len(out)), out)
 
-    def _answer(self, fd: int, cmd: str) -> tuple[float, bytes] | None:
+    def _answer(self, cmd: str) -> tuple[bytes | None, float]:
+        """The reply to ``cmd`` (None: none) and how much later than usual it is sent."""
         self.commands.append(cmd)
         reply = self.dialect.handle(self, cmd)
         if reply is None:
-            return None
+            return None, 0.0
         out = reply.encode("ascii") + self.dialect.terminator
         if self.faults.take("no_reply") is not None:
-            return None
+            return None, 0.0
         if self.faults.take("garble") is not None:
             out = garble(out, keep_suffix=self.dialect.terminator)
         delay = self.faults.take("delay")
-        if delay is not None:
-            return (time.monotonic() + float(delay.get("seconds", 1.0)), out)
-        self._write(fd, out)
-        return None
+        return out, 0.0 if delay is None else float(delay.get("seconds", 1.0))
 
     @staticmethod
     def _write(fd: int, data: bytes) -> None:

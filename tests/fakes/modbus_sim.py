@@ -7,22 +7,31 @@ as a null-modem cable would. Several units (unit ids) share one server, as on a 
 
 Values come from the world on every request; writes act on it: a controller's ``target`` sets
 the channel's pressure target, a valve's coil opens or shuts drainage, a stage's ``target``
-turns the stage. Register encoding here uses pymodbus's own ``convert_to_registers``, not the
-driver's code, so the two are checked against each other.
+turns the stage. Register encoding here uses pymodbus's own ``convert_to_registers``, and units
+this module's own table, not the driver's code, so the two are checked against each other.
 
-Faults honoured (``sim.faults``, per request): delay (seconds=), no_reply, garble,
+Each connection (the bus, on RTU) is served one request at a time, in order, and every reply
+carries its own request's unit and transaction id, as a device does. The RTU bridge keeps a
+real line's time (``LinePacing``): bytes take 10 bit times each at ``baudrate``, a device starts
+its reply ``turnaround_s`` after the request, and each frame is followed by 3.5 characters of
+silence. TCP on loopback is not paced.
+
+Faults honoured (``sim.faults``, per request): delay (seconds=: the reply is worked out when the
+request arrives and sent late, so it carries the values of that moment), no_reply, garble,
 exception (code=). ``drop_connections()`` closes every client connection (TCP) or pulls the
 cable (RTU, ``plug()`` to reconnect); ``stop()`` / ``start()`` / ``restart()`` the server.
+``connections`` counts the connections the server has accepted.
 """
 from __future__ import annotations
 
 import asyncio
 import os
-import queue
 import select
 import shutil
 import tempfile
 import threading
+import time
+from collections import deque
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
@@ -30,15 +39,27 @@ from typing import Literal
 
 from pymodbus.client import ModbusTcpClient
 from pymodbus.constants import ExcCodes
+from pymodbus.exceptions import NoSuchIdException
+from pymodbus.pdu import ExceptionResponse
 from pymodbus.server import ModbusSerialServer, ModbusTcpServer
+from pymodbus.server.requesthandler import ServerRequestHandler
 from pymodbus.simulator import DataType, SimData, SimDevice
 from pymodbus.simulator.simutils import SimUtils
 
-from tests.fakes.faults import FaultPlan, VirtualSerialPort, garble
+from tests.fakes.faults import FaultPlan, LinePacing, OwnerCalls, VirtualSerialPort, garble
 
-# world units -> the map's unit (factor: world value = device value × factor)
-_FACTOR = {"kPa": 1.0, "Pa": 1e-3, "MPa": 1e3, "bar": 100.0, "mm3": 1.0, "ul": 1.0, "ml": 1e3,
-           "cm3": 1e3, "deg": 1.0, "1": 1.0}
+# a device unit -> the world's unit (world value = device value × factor), from the definitions
+_INCH_MM = 25.4
+_LBF_KN = 0.45359237 * 9.80665e-3          # pound-force: 1 lb mass under standard gravity
+UNIT_TO_WORLD: dict[str, float] = {
+    "mm": 1.0, "um": 1e-3, "m": 1e3, "in": _INCH_MM,                     # world: mm
+    "kN": 1.0, "N": 1e-3, "lbf": _LBF_KN,                                # world: kN
+    "kPa": 1.0, "Pa": 1e-3, "MPa": 1e3, "bar": 100.0,                    # world: kPa
+    "psi": _LBF_KN / (_INCH_MM * 1e-3) ** 2,                             # kN/m² = kPa
+    "mm3": 1.0, "ul": 1.0, "ml": 1e3, "cm3": 1e3,                        # world: mm³
+    "mm/min": 1.0, "mm/s": 60.0, "in/min": _INCH_MM,                     # world: mm/min
+    "deg": 1.0, "1": 1.0,
+}
 _DT = ModbusTcpClient.DATATYPE
 _TYPES = {"int16": _DT.INT16, "uint16": _DT.UINT16, "int32": _DT.INT32, "uint32": _DT.UINT32,
           "float32": _DT.FLOAT32}
@@ -75,14 +96,72 @@ def from_registers(regs: list[int], type_: str, word_order: str, byte_order: str
     return ModbusTcpClient.convert_from_registers(regs, _TYPES[type_], word_order=word_order)
 
 
+class _OneRequestAtATime(ServerRequestHandler):
+    """A connection served as a device serves its line: one request at a time, in order.
+
+    (pymodbus's own handler answers requests concurrently and takes the reply's ids from the
+    latest request, so a held-back reply would go out after a later one, under its ids.)"""
+
+    def __init__(self, owner, sim: "ModbusSim") -> None:
+        super().__init__(owner, owner.trace_packet, owner.trace_pdu, owner.trace_connect)
+        self._sim = sim
+        self._requests: deque = deque()
+        self._turn = asyncio.Lock()
+
+    def callback_data(self, data: bytes, addr: tuple | None = None) -> int:
+        used = super().callback_data(data, addr)   # schedules handle_later once per request
+        if self.last_pdu:
+            self._requests.append((self.last_pdu, self.last_addr))
+        return used
+
+    def handle_later(self) -> None:
+        asyncio.run_coroutine_threadsafe(self._answer_next(), self.loop)
+
+    async def _answer_next(self) -> None:
+        async with self._turn:
+            pdu, addr = self._requests.popleft()
+            try:
+                response = await pdu.datastore_update(self.server.context, pdu.dev_id)
+            except NoSuchIdException:
+                if self.server.ignore_missing_devices:
+                    return   # nobody on the bus has that address: silence
+                response = ExceptionResponse(pdu.function_code, ExcCodes.GATEWAY_NO_RESPONSE)
+            except Exception:  # noqa: BLE001 — a device answers a failure with exception 4
+                response = ExceptionResponse(pdu.function_code, ExcCodes.DEVICE_FAILURE)
+            response.transaction_id = pdu.transaction_id
+            response.dev_id = pdu.dev_id
+            delay = self._sim.faults.take("delay")
+            if delay is not None:   # the values were read above: a late reply is a stale one
+                await asyncio.sleep(float(delay.get("seconds", 1.0)))
+            self.server_send(response, addr)
+
+
+class _DeviceLikeServer:
+    sim: "ModbusSim"
+
+    def callback_new_connection(self):
+        return _OneRequestAtATime(self, self.sim)
+
+
+class _TcpServer(_DeviceLikeServer, ModbusTcpServer):
+    pass
+
+
+class _SerialServer(_DeviceLikeServer, ModbusSerialServer):
+    pass
+
+
 class ModbusSim:
     def __init__(self, world, units: list[SimUnit], transport: Literal["tcp", "rtu"] = "tcp",
-                 faults: FaultPlan | None = None) -> None:
+                 faults: FaultPlan | None = None, baudrate: int = 19200,
+                 turnaround_s: float = 0.005) -> None:
         self.world = world
         self.units = {u.unit_id: u for u in units}
         self.transport = transport
         self.faults = faults or FaultPlan()
+        self.pacing = LinePacing(baudrate, turnaround_s=turnaround_s, gap_chars=3.5)
         self.requests = 0
+        self.connections = 0
         self.tcp_port = 0
         self._server = None
         self._loop = asyncio.new_event_loop()
@@ -95,8 +174,7 @@ class ModbusSim:
             self._server_side = VirtualSerialPort(Path(self._dir) / "server-side")
             self.port = VirtualSerialPort(Path(self._dir) / "ttyRS485")
             self._bridge_stop = threading.Event()
-            self._bridge_requests: queue.Queue = queue.Queue()
-            self._wake_r, self._wake_w = os.pipe()
+            self._calls = OwnerCalls("the RTU bridge")
             self._bridge = threading.Thread(target=self._run_bridge, daemon=True, name="rtu bridge")
             self._bridge.start()
         for u in units:
@@ -122,26 +200,19 @@ class ModbusSim:
         self.start()
 
     def drop_connections(self) -> None:
-        """Close every open client connection (TCP) or pull the cable (RTU; ``plug()`` after)."""
+        """Close every open client connection (TCP) or pull the cable (RTU; ``plug()`` after).
+        Returns once they are closed."""
         if self.transport == "rtu":
-            self._on_bridge(self.port.unplug)
+            self._calls.call(self.port.unplug)
             return
 
-        def close_all() -> None:
+        async def close_all() -> None:
             for conn in list(self._server.active_connections.values()):
                 conn.close()
-        self._loop.call_soon_threadsafe(close_all)
+        self._run(close_all())
 
     def plug(self) -> None:
-        self._on_bridge(self.port.plug)
-
-    def _on_bridge(self, fn) -> None:
-        """Run ``fn`` on the bridge thread, which owns the pty fds (no fd closed under a select)."""
-        done = threading.Event()
-        self._bridge_requests.put((fn, done))
-        os.write(self._wake_w, b"x")
-        if not done.wait(timeout=5):
-            raise RuntimeError("the RTU bridge did not act on the request within 5 s")
+        self._calls.call(self.port.plug)
 
     def close(self) -> None:
         if not self._loop.is_running():
@@ -152,12 +223,11 @@ class ModbusSim:
         self._loop.close()
         if self.transport == "rtu":
             self._bridge_stop.set()
-            os.write(self._wake_w, b"x")
+            self._calls.wake()
             self._bridge.join(timeout=5)
             self._server_side.unplug()
             self.port.unplug()
-            os.close(self._wake_r)
-            os.close(self._wake_w)
+            self._calls.close()
         shutil.rmtree(self._dir, ignore_errors=True)
 
     def __enter__(self) -> "ModbusSim":
@@ -172,11 +242,14 @@ class ModbusSim:
     async def _start(self) -> None:
         devices = [self._device(u) for u in self.units.values()]
         if self.transport == "tcp":
-            server = ModbusTcpServer(devices, address=("127.0.0.1", self.tcp_port),
-                                     trace_packet=self._trace)
+            server = _TcpServer(devices, address=("127.0.0.1", self.tcp_port),
+                                trace_packet=self._trace, trace_connect=self._connected)
         else:
-            server = ModbusSerialServer(devices, port=self._server_side.path, baudrate=19200,
-                                        trace_packet=self._trace)
+            self._server_side.flush_input()   # a device that was off heard nothing meanwhile
+            server = _SerialServer(devices, port=self._server_side.path,
+                                   baudrate=self.pacing.baudrate, ignore_missing_devices=True,
+                                   trace_packet=self._trace, trace_connect=self._connected)
+        server.sim = self
         await server.serve_forever(background=True)
         if self.transport == "tcp":
             self.tcp_port = server.transport.sockets[0].getsockname()[1]
@@ -195,12 +268,13 @@ class ModbusSim:
                 blocks.append([SimData(0, count=end, values=0, datatype=DataType.REGISTERS)])
         return SimDevice(id=unit.unit_id, simdata=tuple(blocks), action=partial(self._action, unit))
 
+    def _connected(self, connected: bool) -> None:
+        if connected:
+            self.connections += 1
+
     async def _action(self, unit: SimUnit, fc: int, start: int, address: int, count: int,
                       registers: list[int], set_values) -> ExcCodes | None:
         self.requests += 1
-        delay = self.faults.take("delay")
-        if delay is not None:
-            await asyncio.sleep(float(delay.get("seconds", 1.0)))
         exc = self.faults.take("exception")
         if exc is not None:
             return ExcCodes(int(exc.get("code", ExcCodes.DEVICE_FAILURE)))
@@ -233,10 +307,10 @@ class ModbusSim:
         return p.word_order or m.word_order, p.byte_order or m.byte_order
 
     def _encode(self, m, p, value: float) -> list[int]:
-        return to_registers(value / _FACTOR[p.unit] / p.scale, p.type, *self._orders(m, p))
+        return to_registers(value / UNIT_TO_WORLD[p.unit] / p.scale, p.type, *self._orders(m, p))
 
     def _decode(self, m, p, regs: list[int]) -> float:
-        return from_registers(regs, p.type, *self._orders(m, p)) * p.scale * _FACTOR[p.unit]
+        return from_registers(regs, p.type, *self._orders(m, p)) * p.scale * UNIT_TO_WORLD[p.unit]
 
     # --- the world behind the registers ----------------------------------------------------
     def _value(self, unit: SimUnit, p) -> float:
@@ -288,24 +362,41 @@ class ModbusSim:
         return data
 
     def _run_bridge(self) -> None:
-        """Copy bytes between the server's pty and the driver's, like a null-modem cable."""
+        """Carry bytes between the server's pty and the driver's at the line's pace, like the
+        RS-485 cable: half duplex, so one frame at a time in either direction."""
+        pace = self.pacing
+        deliveries: deque[tuple[float, bool, bytes]] = deque()  # (due, to the driver?, bytes)
+        line_free = 0.0                     # when the next frame may start (after the gap)
+        last: tuple[bool, float] | None = None  # the last chunk: (from the device?, its end)
         while not self._bridge_stop.is_set():
             a, b = self._server_side.master_fd, self.port.master_fd
-            fds = [self._wake_r] + [fd for fd in (a, b) if fd is not None]
-            ready, _, _ = select.select(fds, [], [], 0.5)
-            if self._wake_r in ready:
-                os.read(self._wake_r, 64)
-                while not self._bridge_requests.empty():
-                    fn, done = self._bridge_requests.get()
-                    fn()
-                    done.set()
+            fds = [self._calls.wake_fd] + [fd for fd in (a, b) if fd is not None]
+            timeout = 0.5 if not deliveries else max(0.0, deliveries[0][0] - time.monotonic())
+            ready, _, _ = select.select(fds, [], [], timeout)
+            if self._calls.wake_fd in ready:
+                self._calls.run_pending()
+                deliveries.clear()
+                last = None
                 continue
+            now = time.monotonic()
             for src in ready:
-                dst = b if src == a else a
                 try:
                     data = os.read(src, 4096)
                 except OSError:
                     continue
+                from_device = src == a
+                if last is not None and last[0] == from_device and now <= last[1]:
+                    start = last[1]         # more of the frame still going out
+                else:
+                    start = max(now + (pace.turnaround_s if from_device else 0.0), line_free)
+                end = start + pace.wire_s(len(data))
+                line_free = end + pace.gap_s
+                last = (from_device, end)
+                deliveries.append((end, from_device, data))
+            now = time.monotonic()
+            while deliveries and deliveries[0][0] <= now:
+                _, to_driver, data = deliveries.popleft()
+                dst = self.port.master_fd if to_driver else self._server_side.master_fd
                 if dst is not None:
                     try:
                         os.write(dst, data)
