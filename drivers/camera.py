@@ -241,16 +241,18 @@ class TetheredCamera:
             self._stuck = None
         if self._suspect is None:
             return
+        since = f"'{self._suspect.what}'"
         if not self._backoff.ready():
             raise CameraLostError(self.name, self.port,
-                                  self._backoff.refusal(f"not re-opened since: {self._suspect.what}"))
+                                  self._backoff.refusal(f"not re-opened since {since}"))
+        looked_for = f"serial {self._serial}" if self._serial else f"port {self.port}"
         try:
             self._reopen()
         except CameraError as exc:
-            self._backoff.failed(exc.what)
-            raise CameraLostError(self.name, self.port, f"re-opening after "
-                                  f"'{self._suspect.what}' failed: {exc.what} (next attempt in "
-                                  f"{self._backoff.wait_s():.2f} s)") from exc
+            cause = f"looked for {looked_for}: {exc.what}"
+            self._backoff.failed(cause)
+            raise CameraLostError(self.name, self.port, f"re-opening after {since} failed "
+                                  f"({cause}); next attempt in {self._backoff.wait_s():.2f} s") from exc
         self._backoff.succeeded()
         self._suspect = None
 

@@ -4,8 +4,8 @@ A ``RegisterMap`` (shipped in ``drivers/maps/*.toml``) lists a device's points: 
 input, coil, discrete), address as printed in the manual, type (int16, uint16, int32, uint32,
 float32, bool), word and byte order, scale and unit. ``ModbusDevice`` reads and writes points by
 name, in the product's units (kPa, mm³, degrees; see ``drivers.units``), merging points into one
-request when only other points of the map lie between them. ``ModbusLink`` is one serial line or TCP endpoint, shared by every
-device on it (an RS-485 bus carries several unit ids).
+request when only other points of the map lie between them. ``ModbusLink`` is one serial line
+or TCP endpoint, shared by every device on it (an RS-485 bus carries several unit ids).
 
 Byte order: Modbus sends each register high byte first (``byte_order = "big"``); 32-bit values
 are two registers, high word first (``word_order = "big"``, "ABCD") unless the map says otherwise
@@ -296,10 +296,9 @@ class ModbusLink:
             client.close()
             # pymodbus logs the reason and returns False; name the commonest one ourselves
             missing = s.transport == "rtu" and not os.path.exists(s.serial_port)
-            cause = "cannot connect" + (": no such serial port" if missing else "")
-            self._backoff.failed(cause)
-            raise DeviceConnectionError(device, port, f"{cause} (next attempt in "
-                                        f"{self._backoff.wait_s():.2f} s)")
+            self._backoff.failed("cannot connect" + (": no such serial port" if missing else ""))
+            raise DeviceConnectionError(device, port, f"{self._backoff.last_error} (next "
+                                        f"attempt in {self._backoff.wait_s():.2f} s)")
         self._backoff.succeeded()
         self._client = client
         self._late_reply_possible = False   # a fresh connection holds no old replies
@@ -396,9 +395,6 @@ class ModbusDevice:
 
     def _undefined(self, table: str, first: int, stop: int) -> int:
         """How many wire addresses in first..stop-1 of ``table`` no point of the map covers."""
-        covered = set()
-        for p in self.map.points:
-            if p.table == table:
-                a = self.map.wire_address(p)
-                covered.update(range(a, a + p.count))
+        covered = {r for p in self.map.points if p.table == table
+                   for r in range(self.map.wire_address(p), self.map.wire_address(p) + p.count)}
         return sum(1 for r in range(first, stop) if r not in covered)

@@ -1,9 +1,9 @@
 """``photosoil devices --config config/rig.toml``: list what is attached, read each device once.
 
-With ``--simulate`` the rig file's devices are stood in for by the simulated ones from
-``tests/fakes`` (a frame on a pty, Modbus servers on loopback or a pty, simulated cameras), each
-speaking the configured profile or map; the same drivers then talk to them. This is, with the
-demo, the one deliberate use of the fakes at run time.
+With ``--simulate`` the rig file's devices are stood in for by the simulated ones
+(``photosoil_lab.sim.SimulatedDevices``: a frame on a pty, Modbus servers on loopback or a pty,
+simulated cameras), each speaking the configured profile or map; the same drivers then talk to
+them.
 """
 from __future__ import annotations
 
@@ -11,14 +11,11 @@ import argparse
 import glob
 import logging
 import sys
-from dataclasses import replace
 from typing import Callable
 
-from drivers.camera import TetheredCamera
 from drivers.errors import DeviceError
-from photosoil_lab.config import ConfigError
-from photosoil_lab.rig_config import (DevicesConfig, frame_profile, load_devices, open_devices,
-                                      register_map)
+from photosoil_lab.rig_config import DevicesConfig, load_devices, open_devices
+from photosoil_lab.sim import SimulatedDevices
 
 
 def add_parser(subparsers) -> None:
@@ -70,7 +67,7 @@ def _found(cfg: DevicesConfig, simulated: bool) -> list[str]:
                        glob.glob("/dev/ttyACM*")))
     lines = [f"serial ports: {', '.join(ports) or 'none'}"]
     try:
-        from drivers.camera import list_cameras
+        from drivers.gphoto2_backend import list_cameras
         cams = list_cameras()
         lines.append("cameras (gphoto2): " + (", ".join(f"{c.model} on {c.port}" for c in cams)
                                               or "none"))
@@ -121,65 +118,3 @@ def _read_all(cfg: DevicesConfig, camera_factory) -> list[tuple[str, str, bool, 
     finally:
         devices.close()
     return results
-
-
-class SimulatedDevices:
-    """The fakes for every device a rig file configures, and the config rewritten to reach them."""
-
-    def __init__(self, cfg: DevicesConfig, clock_speed: float = 1.0) -> None:
-        self._closers: list[Callable[[], None]] = []
-        try:
-            self._start(cfg, clock_speed)
-        except BaseException:
-            self.close()
-            raise
-
-    def _start(self, cfg: DevicesConfig, clock_speed: float) -> None:
-        from drivers.camera import CameraInfo
-        try:
-            from tests.fakes.camera_sim import SimCameraBackend
-            from tests.fakes.clock import SimClock
-            from tests.fakes.loadframe_sim import DIALECTS, LoadFrameSim
-            from tests.fakes.modbus_sim import ModbusSim, SimUnit
-            from tests.fakes.world import default_world
-        except ImportError as exc:   # installed without the tests package
-            raise SystemExit("photosoil devices --simulate needs the simulated devices "
-                             f"(tests/fakes): run it from a source checkout ({exc})") from exc
-        self.world = default_world(clock=SimClock(speed=clock_speed))
-        self._backends = {
-            c.name: SimCameraBackend(self.world, camera=i, scale=0.02,
-                                     info=CameraInfo("Simulated DSLR", c.port or f"sim:{i}",
-                                                     c.serial or f"SIM{i:04d}"))
-            for i, c in enumerate(cfg.cameras)}
-        frame = cfg.frame
-        if frame is not None:
-            profile = frame_profile(cfg).name
-            if profile not in DIALECTS:
-                raise ConfigError(f"{cfg.source}: [devices.frame] profile {profile!r}: no simulated "
-                                  f"frame speaks it (simulated: {', '.join(DIALECTS)})")
-            sim = LoadFrameSim(self.world, profile)
-            self._closers.append(sim.close)
-            frame = replace(frame, port=sim.path)
-        links = []
-        for link in cfg.links:
-            units = [SimUnit(c.unit_id, register_map(cfg, c.map), "controller", channel=c.channel)
-                     for c in cfg.controllers if c.link == link.name]
-            if cfg.valve and cfg.valve.link == link.name:
-                v = cfg.valve
-                units.append(SimUnit(v.unit_id, register_map(cfg, v.map), "valve", coil=v.coil,
-                                     open_when_energised=v.open_when_energised))
-            if cfg.stage and cfg.stage.link == link.name:
-                units.append(SimUnit(cfg.stage.unit_id, register_map(cfg, cfg.stage.map), "stage"))
-            msim = ModbusSim(self.world, units, transport=link.transport)
-            self._closers.append(msim.close)
-            links.append(replace(link, host="127.0.0.1", tcp_port=msim.tcp_port)
-                         if link.transport == "tcp" else replace(link, serial_port=msim.path))
-        self.config = replace(cfg, frame=frame, links=tuple(links))
-
-    def camera(self, cam_cfg) -> TetheredCamera:
-        return TetheredCamera(self._backends[cam_cfg.name], cam_cfg.name,
-                              cam_cfg.call_timeout_s, cam_cfg.busy_retries)
-
-    def close(self) -> None:
-        for close in reversed(self._closers):
-            close()

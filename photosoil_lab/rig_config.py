@@ -5,24 +5,31 @@ data shipped with the drivers (``drivers/profiles``, ``drivers/maps``) or files 
 file. A profile or map is named by its file stem (``"tinius-olsen-ascii"``) or given as a path
 relative to the rig file. Other sections of the rig file belong to other modules and are not
 read here. See ``config/rig.toml`` for a commented example.
+
+``open_devices`` builds the drivers; ``Devices.read()`` is the service's poll (frame, every
+controller, valve), each serial line or TCP endpoint read on its own thread at the same time.
 """
 from __future__ import annotations
 
+import time
 import tomllib
-from dataclasses import dataclass, field
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Literal
 
-from drivers.camera import TetheredCamera, open_camera
-from drivers.controllers import ModbusPressureController
-from drivers.loadframe import PROFILES_DIR, FrameProfile, SerialLoadFrame
+from drivers.camera import TetheredCamera
+from drivers.controllers import ControllerReading, ModbusPressureController
+from drivers.errors import DeviceError
+from drivers.gphoto2_backend import open_camera
+from drivers.loadframe import PROFILES_DIR, FrameProfile, FrameReading, SerialLoadFrame
 from drivers.modbus import MAPS_DIR, ModbusDevice, ModbusLink, ModbusLinkSettings, RegisterMap
 from drivers.stage import ModbusRotaryStage
 from drivers.valve import ModbusValve
 from photosoil_lab.config import ConfigError, config_from_dict, load_config
 
 __all__ = ["DevicesConfig", "FrameConfig", "ControllerConfig", "ValveConfig", "StageConfig",
-           "CameraConfig", "load_devices", "open_devices", "Devices"]
+           "CameraConfig", "load_devices", "open_devices", "Devices", "RigReading"]
 
 
 @dataclass(frozen=True)
@@ -30,6 +37,11 @@ class FrameConfig:
     port: str                          # e.g. "/dev/serial/by-id/usb-FTDI_...-if00-port0"
     profile: str = "tinius-olsen-ascii"
     name: str = "frame"
+    timeout_s: float | None = None     # reply timeout, if not the profile's
+
+    def __post_init__(self) -> None:
+        if self.timeout_s is not None and self.timeout_s <= 0:
+            raise ValueError(f"timeout_s = {self.timeout_s}: expected > 0 s")
 
 
 @dataclass(frozen=True)
@@ -142,13 +154,29 @@ def resolve(name: str, shipped: Path, base_dir: str, what: str) -> Path:
 
 
 def frame_profile(cfg: DevicesConfig) -> FrameProfile:
+    """The frame's profile, with the rig file's timeout if it sets one."""
     assert cfg.frame is not None
-    return load_config(resolve(cfg.frame.profile, PROFILES_DIR, cfg.base_dir, "frame profile"),
-                       FrameProfile)
+    profile = load_config(resolve(cfg.frame.profile, PROFILES_DIR, cfg.base_dir, "frame profile"),
+                          FrameProfile)
+    if cfg.frame.timeout_s is not None:
+        profile = replace(profile, serial=replace(profile.serial, timeout_s=cfg.frame.timeout_s))
+    return profile
 
 
 def register_map(cfg: DevicesConfig, name: str) -> RegisterMap:
     return load_config(resolve(name, MAPS_DIR, cfg.base_dir, "register map"), RegisterMap)
+
+
+@dataclass(frozen=True)
+class RigReading:
+    """One poll of the rig. A device that failed has no value here and its error in ``errors``
+    (keyed by the device's name: "frame", "cell", "drain valve", ...)."""
+
+    time_s: float                                # time.time() when the poll started
+    frame: FrameReading | None
+    controllers: dict[str, ControllerReading]    # by channel
+    valve_open: bool | None
+    errors: dict[str, DeviceError]
 
 
 @dataclass
@@ -163,6 +191,7 @@ class Devices:
     camera_configs: tuple[CameraConfig, ...]
     camera_factory: Callable[[CameraConfig], TetheredCamera]
     cameras: dict[str, TetheredCamera] = field(default_factory=dict)
+    _pool: ThreadPoolExecutor | None = field(default=None, init=False, repr=False)
 
     def camera(self, name: str) -> TetheredCamera:
         if name not in self.cameras:
@@ -170,13 +199,66 @@ class Devices:
             self.cameras[name] = self.camera_factory(cfg)
         return self.cameras[name]
 
-    def close(self) -> None:
-        for cam in self.cameras.values():
-            cam.close()
+    def read(self) -> RigReading:
+        """Frame, controllers and valve, once. Devices on different lines are read at the same
+        time (a line carries one request at a time; three lines take as long as the slowest)."""
+        started = time.time()
+        values: dict[str, Any] = {}
+        errors: dict[str, DeviceError] = {}
+
+        def read_group(group: list[tuple[str, Callable[[], Any]]]) -> None:
+            for name, read in group:
+                try:
+                    values[name] = read()
+                except DeviceError as exc:
+                    errors[name] = exc
+
+        groups = self._poll_groups()
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(max_workers=max(1, len(groups) - 1),
+                                            thread_name_prefix="rig poll")
+        others = [self._pool.submit(read_group, g) for g in groups[1:]]
+        if groups:
+            read_group(groups[0])
+        for f in others:
+            f.result()
+        return RigReading(time_s=started, frame=values.get(self.frame.name) if self.frame else None,
+                          controllers={ch: values[ch] for ch in self.controllers if ch in values},
+                          valve_open=values.get(self.valve.name) if self.valve else None,
+                          errors=errors)
+
+    def _poll_groups(self) -> list[list[tuple[str, Callable[[], Any]]]]:
+        """What ``read`` reads, one group per line, each group read in order."""
+        by_link: dict[int, list[tuple[str, Callable[[], Any]]]] = {}
+        for channel, c in self.controllers.items():
+            by_link.setdefault(id(c.device.link), []).append((channel, c.read))
+        if self.valve is not None:
+            by_link.setdefault(id(self.valve.device.link), []).append(
+                (self.valve.name, self.valve.state))
+        groups = list(by_link.values())
         if self.frame is not None:
-            self.frame.close()
-        for link in self.links.values():
-            link.close()
+            groups.append([(self.frame.name, self.frame.read)])
+        return groups
+
+    def close(self) -> None:
+        """Close every camera, the frame and every link, even when one of them fails to close
+        (the first error is raised once all have been tried)."""
+        closers: list[Callable[[], None]] = [cam.close for cam in self.cameras.values()]
+        if self.frame is not None:
+            closers.append(self.frame.close)
+        closers += [link.close for link in self.links.values()]
+        if self._pool is not None:
+            closers.append(self._pool.shutdown)
+        errors = []
+        for close in closers:
+            try:
+                close()
+            except Exception as exc:  # noqa: BLE001 — re-raised below, after the rest
+                errors.append(exc)
+        if errors:
+            for other in errors[1:]:
+                errors[0].add_note(f"also failed while closing: {other!r}")
+            raise errors[0]
 
 
 def gphoto2_camera(cfg: CameraConfig) -> TetheredCamera:

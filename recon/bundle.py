@@ -74,17 +74,15 @@ def nominal_cell_crossing(cell: CellNominal, margin_mm: float = 3.0) -> CellCros
         centre = np.asarray(centre, float)
         d = np.asarray(points, float) - centre
         c = centre[:2] - axis
-        dd = np.einsum("ij,ij->i", d[:, :2], d[:, :2])
+        dd = np.maximum(np.einsum("ij,ij->i", d[:, :2], d[:, :2]), 1e-12)   # vertical: inside or not
         cd = d[:, :2] @ c
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t_star = -cd / dd
-            disc = cd * cd - dd * (c @ c - r_test * r_test)
-            sq = np.sqrt(np.maximum(disc, 0.0))
-            t_a, t_b = (-cd - sq) / dd, (-cd + sq) / dd
-        lo, hi = np.maximum(t_a, 0.0), np.minimum(t_b, 1.0)
+        t_star = -cd / dd                      # closest approach to the axis
+        disc = cd * cd - dd * (c @ c - r_test * r_test)
+        sq = np.sqrt(np.maximum(disc, 0.0))
+        lo, hi = np.maximum((-cd - sq) / dd, 0.0), np.minimum((-cd + sq) / dd, 1.0)
         z1, z2 = centre[2] + lo * d[:, 2], centre[2] + hi * d[:, 2]
         z_overlap = (np.maximum(z1, z2) >= z_lo) & (np.minimum(z1, z2) <= z_hi)
-        return (dd > 0) & (disc > 0) & (t_star < 1.0) & (lo < hi) & z_overlap
+        return (disc > 0) & (t_star < 1.0) & (lo < hi) & z_overlap
 
     return crosses
 
@@ -127,17 +125,18 @@ def _project(camera: CameraModel, xc: np.ndarray, jacobian: bool):
 
 
 def _robust(loss: str, s: np.ndarray):
-    """ρ(s) and ρ'(s) of a loss on s = |r|² / f²."""
+    """ρ(s), ρ'(s) and ρ''(s) of a loss on s = |r|² / f²."""
     if loss == "linear":
-        return s, np.ones_like(s)
+        return s, np.ones_like(s), np.zeros_like(s)
     if loss == "soft_l1":
         q = np.sqrt(1.0 + s)
-        return 2.0 * (q - 1.0), 1.0 / q
+        return 2.0 * (q - 1.0), 1.0 / q, -0.5 / (q * q * q)
     if loss == "huber":
         big = s > 1.0
         rs = np.sqrt(np.where(big, s, 1.0))
-        return np.where(big, 2.0 * rs - 1.0, s), np.where(big, 1.0 / rs, 1.0)
-    return np.log1p(s), 1.0 / (1.0 + s)   # cauchy
+        return (np.where(big, 2.0 * rs - 1.0, s), np.where(big, 1.0 / rs, 1.0),
+                np.where(big, -0.5 / (rs * rs * rs), 0.0))
+    return np.log1p(s), 1.0 / (1.0 + s), -1.0 / (1.0 + s) ** 2   # cauchy
 
 
 def _segments(keys: np.ndarray, n: int):
@@ -210,20 +209,24 @@ class _Problem:
         Jx = A[self.free] @ Ri[self.free]
         return r, Jp, Jx
 
-    def normal_equations(self, r, Jp, Jx, w):
-        """Blocks of JᵀWJ and JᵀWr: U (n,6,6), W per free observation (6,3), V (m,3,3), gradients."""
+    def normal_equations(self, r, Jp, Jx, w, Wm=None):
+        """Blocks of JᵀWJ and the gradient Jᵀ(w ⊙ r): U (n,6,6), W per free observation (6,3),
+        V (m,3,3), gp, gx. ``w`` (N, 2): gradient weights; ``Wm`` (N, 2, 2): the loss's Hessian
+        in image coordinates (None: diag(w), plain reweighting)."""
         n, m, f = self.n_img, self.n_free, self.free
-        wJp = Jp * w[:, :, None]           # w (N, 2): a weight per image coordinate
-        Jflat, wJflat, rflat = Jp.reshape(-1, 6), wJp.reshape(-1, 6), r.reshape(-1)
+        HJp = Jp * w[:, :, None] if Wm is None else Wm @ Jp
+        g = (w * r).reshape(-1)
+        Jflat, HJflat = Jp.reshape(-1, 6), HJp.reshape(-1, 6)
         U, gp = np.zeros((n, 6, 6)), np.zeros((n, 6))
         ends = np.append(self.img_starts[1:], len(r))
         for i, (a, b) in enumerate(zip(2 * self.img_starts, 2 * ends)):
-            U[i] = wJflat[a:b].T @ Jflat[a:b]
-            gp[i] = wJflat[a:b].T @ rflat[a:b]
-        wJx = Jx * w[f, :, None]
-        Wb = wJp[f].transpose(0, 2, 1) @ Jx
-        V = _sum_by(wJx.transpose(0, 2, 1) @ Jx, self.pt_order, self.pt_starts, m)
-        gx = _sum_by(np.einsum("nki,nk->ni", wJx, r[f]), self.pt_order, self.pt_starts, m)
+            U[i] = HJflat[a:b].T @ Jflat[a:b]
+            gp[i] = Jflat[a:b].T @ g[a:b]
+        HJx = Jx * w[f, :, None] if Wm is None else Wm[f] @ Jx
+        JxT = Jx.transpose(0, 2, 1)
+        Wb = Jp[f].transpose(0, 2, 1) @ HJx
+        V = _sum_by(JxT @ HJx, self.pt_order, self.pt_starts, m)
+        gx = _sum_by((JxT @ (w * r)[f][:, :, None])[:, :, 0], self.pt_order, self.pt_starts, m)
         return U, Wb, V, gp, gx
 
     def dense(self, blocks: np.ndarray) -> np.ndarray:
@@ -251,14 +254,23 @@ def _solve(prob: _Problem, R, t, X, loss, f_scale, q=None, max_iter=40, tol_mm=1
     q = np.ones((len(prob.img), 2)) if q is None else q
 
     def cost_of(r):
-        rho, drho = _robust(loss, np.einsum("ij,ij->i", q, r * r) / f_scale ** 2)
-        return 0.5 * f_scale ** 2 * rho.sum(), q * drho[:, None]
+        """Cost, gradient weights (N, 2) and the loss's Hessian (N, 2, 2) in image coordinates:
+        along the weighted residual ρ' + 2 s ρ'' (≥ 0), across it ρ' — so that the steps converge
+        like Newton's on the loss, not like plain reweighting."""
+        rq = np.sqrt(q) * r
+        s = np.einsum("ij,ij->i", rq, rq) / f_scale ** 2
+        rho, d1, d2 = _robust(loss, s)
+        along = np.maximum(d1 + 2.0 * s * d2, 0.0)
+        u = rq / np.maximum(np.linalg.norm(rq, axis=1, keepdims=True), 1e-300)
+        H = d1[:, None, None] * np.eye(2) + (along - d1)[:, None, None] * u[:, :, None] * u[:, None, :]
+        sq = np.sqrt(q)
+        return 0.5 * f_scale ** 2 * rho.sum(), q * d1[:, None], H * sq[:, :, None] * sq[:, None, :]
 
     r, Jp, Jx = prob.residuals(R, t, X, jacobian=True)
-    cost, w = cost_of(r)
+    cost, w, Wm = cost_of(r)
     lam = 1e-4
     for _ in range(max_iter):
-        U, Wb, V, gp, gx = prob.normal_equations(r, Jp, Jx, w)
+        U, Wb, V, gp, gx = prob.normal_equations(r, Jp, Jx, w, Wm)
         dU, dV = np.einsum("nii->ni", U), np.einsum("nii->ni", V)
         improved = False
         for _ in range(10):
@@ -273,7 +285,7 @@ def _solve(prob: _Problem, R, t, X, loss, f_scale, q=None, max_iter=40, tol_mm=1
             R_new = _exp_so3(dp[:, :3]) @ R
             t_new, X_new = t + dp[:, 3:], X + dx
             r_new, Jp_new, Jx_new = prob.residuals(R_new, t_new, X_new, jacobian=True)
-            cost_new, w_new = cost_of(r_new)
+            cost_new, w_new, Wm_new = cost_of(r_new)
             if np.isfinite(cost_new) and cost_new <= cost:
                 improved = True
                 break
@@ -281,7 +293,7 @@ def _solve(prob: _Problem, R, t, X, loss, f_scale, q=None, max_iter=40, tol_mm=1
         if not improved:
             break
         rel = (cost - cost_new) / max(cost, 1e-300)
-        R, t, X, r, Jp, Jx, cost, w = R_new, t_new, X_new, r_new, Jp_new, Jx_new, cost_new, w_new
+        R, t, X, r, Jp, Jx, cost, w, Wm = R_new, t_new, X_new, r_new, Jp_new, Jx_new, cost_new, w_new, Wm_new
         lam = max(lam / 10.0, 1e-9)
         small = (np.abs(dp[:, :3]).max(initial=0.0) < 1e-3 * tol_mm
                  and np.abs(dp[:, 3:]).max(initial=0.0) < tol_mm and np.abs(dx).max(initial=0.0) < tol_mm)
@@ -457,9 +469,10 @@ def adjust(camera: CameraModel, detections: list[ImageDetections], layout: Targe
         sel = (img == i) & np.isfinite(xyz).all(axis=1)
         n_tie = (sel & ~is_ctrl).sum() // 4
         if n_tie < min_control_markers:
-            dropped[i] = (f"too few control points: {n_ctrl} control marker(s) (need "
-                          f"{min_control_markers}) and {n_tie} triangulated cell sticker(s) "
-                          "for resection")
+            why = (f"too few control points: {n_ctrl} control marker(s) (need {min_control_markers})"
+                   if n_ctrl < min_control_markers else
+                   f"its {n_ctrl} control markers fit no single pose (PnP + RANSAC failed)")
+            dropped[i] = f"{why}, and {n_tie} triangulated cell sticker(s) for resection"
             continue
         pose = _pnp(camera, xyz[sel], uv[sel], threshold)
         if pose is None:
@@ -623,9 +636,10 @@ def _covariance(prob: _Problem, R, t, X, r, Jp, Jx, w, imgs, keys, q=None):
     U, Wb, V, _, _ = prob.normal_equations(r, Jp, Jx, w)
     n, m = prob.n_img, prob.n_free
     dof = 2 * len(r) - 6 * n - 3 * m
-    # σ₀² from the full scatter of the (variance-weighted) residuals that survived the outlier
-    # test: the loss's down-weighting of the tails would understate it
-    sigma_sq = float(np.sum((np.ones_like(r) if q is None else q) * r * r) / max(dof, 1))
+    # σ₀² of the robustly weighted residuals, divided by the loss's mean weight (Huber's
+    # correction): the down-weighted tails would otherwise understate it
+    q = np.ones_like(r) if q is None else q
+    sigma_sq = float(np.sum(w * r * r) / max(dof, 1) / np.mean(w / q))
     Vinv = np.linalg.inv(V) if m else np.zeros((0, 3, 3))
     S = prob.schur(U, Wb, Vinv)
     L = cholesky(S, lower=True)

@@ -41,6 +41,7 @@ HW_MIN, HW_MAX = 1, 5        # half-width (px) of the windows across an edge
 XC_NARROW_PX = 4.0           # X-corners with less white margin (px) get 1-px windows: only
                              # trusted where seen nearly square-on
 EDGE_FIT_MAX_RMS_PX = 0.25   # an edge whose fit residual is worse is occluded or not an edge
+ROUGH_EDGE_FACTOR, ROUGH_EDGE_MIN_PX = 3.0, 0.06   # marker edge rms limit: × the image's median
 FOLD_F = 10.0                # F statistic above which an X-corner's edge is fitted as folded
 STEP_SIGMAS, STEP_MIN_PX = 5.0, 0.05   # a half-edge missing its X-corner by more is a step
 REACH = 0.65                 # X-corner edges are sampled out to this fraction of a square
@@ -414,8 +415,12 @@ def refine_marker_corners(img: np.ndarray, corners: np.ndarray, bits: int,
     origin = 0.5 * (a + b)
     scale = 0.5 * length
     g = seg[ok]
-    curves, _, _, _, good, _ = _fit_curves(pts[ok], g, 4 * M, origin, t_hat, n_hat, scale,
-                                        np.full(4 * M, QUAD))
+    curves, rms, _, _, good, _ = _fit_curves(pts[ok], g, 4 * M, origin, t_hat, n_hat, scale,
+                                          np.full(4 * M, QUAD))
+    # an edge that a quadratic follows much worse than this image's other edges is bent by
+    # something (a shear band across the marker, an occluder): its corners would be off
+    if good.any():
+        good &= rms <= max(ROUGH_EDGE_FACTOR * float(np.median(rms[good])), ROUGH_EDGE_MIN_PX)
     p = _intersect(a, curves.take(prev), curves)
     p[~(good[prev] & good)] = np.nan
     moved = np.linalg.norm(p - a, axis=1) > np.maximum(3.0, 0.15 * across_len.ravel())
@@ -564,12 +569,12 @@ def refine_charuco_corners(img: np.ndarray, board: _Board, markers: dict[int, np
     origin = np.repeat(p0, 2, 0)
     scale = 0.5 * length
     pk, gk = pts[ok], seg[ok] // 2
-    smooth, _, rss_s, cnt, good_s, _ = _fit_curves(pk, gk, 2 * K, origin, t_hat, n_hat, scale,
+    smooth, rms_s, rss_s, cnt, good_s, _ = _fit_curves(pk, gk, 2 * K, origin, t_hat, n_hat, scale,
                                                 np.full(2 * K, QUAD))
     p = _intersect(p0, smooth.take(slice(0, None, 2)), smooth.take(slice(1, None, 2)))
     q = np.where(np.isfinite(p), p, p0)
     split = np.einsum("ij,ij->i", np.repeat(q, 2, 0) - origin, t_hat) / scale
-    kinked, _, rss_k, _, good_k, _ = _fit_curves(pk, gk, 2 * K, origin, t_hat, n_hat, scale,
+    kinked, rms_k, rss_k, _, good_k, _ = _fit_curves(pk, gk, 2 * K, origin, t_hat, n_hat, scale,
                                               np.full(2 * K, KINKED_QUAD), split)
     # F-test for the two (or four) extra parameters of the fold
     f_stat = (rss_s - rss_k) / 2.0 / np.maximum(rss_k / np.maximum(cnt - 5, 1), 1e-12)
@@ -580,6 +585,9 @@ def refine_charuco_corners(img: np.ndarray, board: _Board, markers: dict[int, np
                                          (smooth.origin, smooth.t_hat, smooth.n_hat,
                                           smooth.scale, smooth.split, smooth.coef))))
     good = good_s | good_k
+    rms = np.where(use_k, rms_k, rms_s)
+    if good.any():
+        good &= rms <= max(ROUGH_EDGE_FACTOR * float(np.median(rms[good])), ROUGH_EDGE_MIN_PX)
     p = _intersect(q, curves.take(slice(0, None, 2)), curves.take(slice(1, None, 2)))
     half_cnt = np.bincount(seg[ok], None, 4 * K).reshape(K, 2, 2)
     fine = good[0::2] & good[1::2] & (half_cnt >= 3).all((1, 2)) & np.isfinite(p).all(1)
@@ -653,7 +661,8 @@ def detect_image(image: np.ndarray, layout: TargetLayout, image_index: int = 0) 
     refined = refine_marker_corners(gray, coarse, info.bits, margin)
     fine = np.isfinite(refined).all((1, 2))
     if (~fine).any():
-        warnings.append(f"{int((~fine).sum())} markers dropped: sub-pixel edge fit failed "
+        warnings.append(f"{int((~fine).sum())} markers dropped: an edge fit failed or is not "
+                        "smooth (occlusion, shear band, foreshortening) "
                         f"(ids {', '.join(str(int(i)) for i in ids[~fine])})")
     order = np.argsort(ids[fine], kind="stable")
     m_ids, m_corners = ids[fine][order], refined[fine][order]

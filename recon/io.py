@@ -54,6 +54,7 @@ def read_gray(path: str | Path) -> np.ndarray:
 def _read_and_detect(args) -> ImageRead:
     index, path, layout = args
     from recon.detect import detect_image
+    cv2.setNumThreads(1)   # one image per process: OpenCV's own threads would oversubscribe
     try:
         img = read_gray(path)
     except PhotoSetError as exc:
@@ -72,7 +73,9 @@ def detect_photo_set(paths: list[Path], layout: TargetLayout, workers: int = 2,
             if progress:
                 progress(len(out), len(jobs))
         return out
-    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("fork")) as pool:
+    # spawn, not fork: a forked child inherits OpenCV's thread pool in a broken state and can
+    # hang in its first parallel call (the parent may have used cv2 already)
+    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
         for r in pool.map(_read_and_detect, jobs, chunksize=1):
             out.append(r)
             if progress:

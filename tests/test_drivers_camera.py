@@ -9,8 +9,10 @@ import cv2
 import numpy as np
 import pytest
 
+from drivers.backoff import Backoff
 from drivers.camera import CameraInfo, Gphoto2Backend, TetheredCamera, list_cameras, open_camera
-from drivers.errors import CameraBusyError, CameraError, DeviceStateError, NoCameraError
+from drivers.errors import (CameraBusyError, CameraError, CameraLostError, CameraRefusedError,
+                            DeviceStateError, NoCameraError)
 from tests.fakes.camera_sim import SimCameraBackend
 from tests.fakes.clock import SimClock
 from tests.fakes.world import default_world
@@ -83,17 +85,65 @@ def test_a_camera_that_stays_busy_is_a_clear_failure(world, tmp_path):
 def test_a_hung_call_times_out_and_the_camera_recovers_after(world, tmp_path):
     backend = SimCameraBackend(world, render=flat())
     cam = TetheredCamera(backend, "cam0", call_timeout_s=0.2)
-    backend.faults.arm("hang", seconds=0.6)
+    backend.faults.arm("hang", seconds=20)       # until unhang()
     t0 = time.monotonic()
     with pytest.raises(CameraError, match="capture did not return within 0.2 s"):
         cam.capture(tmp_path / "x.png")
-    assert time.monotonic() - t0 < 1.0
+    assert time.monotonic() - t0 < 5             # the timeout, not the hang
     with pytest.raises(CameraError, match=r"an earlier call \(capture\) has not returned"):
         cam.capture(tmp_path / "x.png")
-    time.sleep(0.6)
     inits = backend.inits
-    cam.capture(tmp_path / "y.png")
+    backend.unhang()
+    _eventually(lambda: cam.capture(tmp_path / "y.png"), match="has not returned")
+    assert (tmp_path / "y.png").exists()
     assert backend.inits == inits + 1   # re-initialised once the stuck call came back
+
+
+def test_an_unplugged_camera_is_found_again_by_serial_on_its_new_port(world, tmp_path):
+    other = SimCameraBackend(world, camera=1, render=flat(), name="cam1")
+    backend = SimCameraBackend(world, camera=0, render=flat(), name="cam0")
+    cam = TetheredCamera(backend, "cam0", call_timeout_s=5, backoff=Backoff(0.5, 0.5),
+                         discover=lambda: [b for b in (other, backend) if b.plugged])
+    cam.apply_settings({"iso": "400"})
+    cam.capture(tmp_path / "a.png")
+    backend.unplug()
+    with pytest.raises(CameraError, match="cam0 on sim:0: "):
+        cam.capture(tmp_path / "b.png")
+    # still unplugged: re-opening says what it looked for and what it found; calls during the
+    # back-off that follows fail at once, repeating that
+    with pytest.raises(CameraLostError, match=r"^cam0 on sim:0: re-opening after .* failed \(looked "
+                                              r"for serial SIM0000: no camera matches \(found: "
+                                              r"Simulated DSLR on sim:1 serial SIM0001\)"):
+        cam.capture(tmp_path / "b.png")
+    with pytest.raises(CameraLostError, match=r"not re-opened since .*looked for serial SIM0000"):
+        cam.capture(tmp_path / "b.png")
+    backend.plug()
+    assert backend.info.port == "sim:0.1"        # a replugged camera is renumbered
+    backend.config["iso"] = "100"                # and may have forgotten its settings
+    _eventually(lambda: cam.capture(tmp_path / "c.png"), match="next attempt in|no camera matches")
+    assert (tmp_path / "c.png").exists() and cam.port == "sim:0.1"
+    assert backend.config["iso"] == "400"        # applied again on re-opening
+    assert other.inits == 0                      # the other camera was left alone
+
+
+def test_a_camera_opened_by_port_learns_its_serial_to_be_found_again(world, tmp_path):
+    backend = SimCameraBackend(world, render=flat(), name="cam0",
+                               info=CameraInfo("Simulated DSLR", "sim:0"))   # serial not known
+    backend.config["serialnumber"] = "032021001234"
+    cam = TetheredCamera(backend, "cam0", backoff=Backoff(0.01, 0.05),
+                         discover=lambda: [backend] if backend.plugged else [])
+    assert cam.info.serial == "032021001234"
+    backend.unplug()
+    backend.plug()
+    _eventually(lambda: cam.capture(tmp_path / "a.png"), match="cam0")
+    assert cam.port == "sim:0.1"
+
+
+def test_errors_name_the_camera_as_the_rig_file_does(world):
+    backend = SimCameraBackend(world, render=flat(), name="cam0")
+    cam = TetheredCamera(backend, "cam0")
+    with pytest.raises(CameraRefusedError, match=r"^cam0 on sim:0: set iso: gphoto2 error -2"):
+        cam.apply_settings({"iso": "123"})
 
 
 def test_settings_are_applied_read_back_and_restored(world):
@@ -105,13 +155,13 @@ def test_settings_are_applied_read_back_and_restored(world):
         "iso": "400", "shutter": "1/125", "aperture": "11", "image_format": "RAW",
         "capture_target": "Memory card"}
     assert backend.config["shutterspeed"] == "1/125"
-    with pytest.raises(CameraError, match="set iso: gphoto2 error -2"):
-        cam.apply_settings({"iso": "123"})
+    with pytest.raises(CameraRefusedError, match="set iso: gphoto2 error -2"):
+        cam.apply_settings({"iso": "123"})   # refused: the session is kept
     with pytest.raises(ValueError, match="unknown setting 'whitebalance'"):
         cam.apply_settings({"whitebalance": "auto"})
     cam.close()
     assert backend.config["iso"] == "100" and backend.config["capturetarget"] == "Internal RAM"
-    assert not backend.session
+    assert not backend.session and backend.inits == 1
 
 
 def test_a_setting_the_camera_silently_ignores_is_caught(world):
@@ -184,3 +234,16 @@ def test_a_camera_is_chosen_by_port_or_serial():
     with pytest.raises(NoCameraError, match="name one by port or serial"):
         choose_camera(cams, None, None)
     assert choose_camera(cams[:1], None, None) == cams[0]
+
+
+def _eventually(fn, match: str, within_s: float = 5.0):
+    """``fn()`` once it stops failing with a CameraError matching ``match``."""
+    import re
+    deadline = time.monotonic() + within_s
+    while True:
+        try:
+            return fn()
+        except CameraError as exc:
+            if not re.search(match, str(exc)) or time.monotonic() > deadline:
+                raise
+            time.sleep(0.01)

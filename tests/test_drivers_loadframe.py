@@ -1,4 +1,6 @@
-"""The load-frame engine runs each shipped profile against a simulated frame behind a pty."""
+"""The load-frame engine runs each shipped profile against a simulated frame behind a pty (paced
+at the profile's baud rate). Happy paths use ``HAPPY_TIMEOUT_S`` (a loaded machine stalls the
+fake); only the tests of silence and lateness shorten it."""
 from __future__ import annotations
 
 import time
@@ -16,9 +18,11 @@ from tests.fakes.world import default_world
 pytestmark = pytest.mark.timeout(30)
 
 PROFILES = ("tinius-olsen-ascii", "scpi-style-lf")
+HAPPY_TIMEOUT_S = 2.0
+FAULT_TIMEOUT_S = 0.2
 
 
-def profile(name: str, timeout_s: float = 0.2, retries: int = 1) -> FrameProfile:
+def profile(name: str, timeout_s: float = HAPPY_TIMEOUT_S, retries: int = 1) -> FrameProfile:
     p = load_config(PROFILES_DIR / f"{name}.toml", FrameProfile)
     return replace(p, serial=replace(p.serial, timeout_s=timeout_s, retries=retries))
 
@@ -35,6 +39,16 @@ def world():
 def rig(request, world):
     sim = LoadFrameSim(world, request.param)
     frame = SerialLoadFrame(sim.path, profile(request.param))
+    yield world, sim, frame
+    frame.close()
+    sim.close()
+
+
+@pytest.fixture(params=PROFILES)
+def fault_rig(request, world):
+    """A frame whose driver gives up quickly, for the tests of silence."""
+    sim = LoadFrameSim(world, request.param)
+    frame = SerialLoadFrame(sim.path, profile(request.param, timeout_s=FAULT_TIMEOUT_S))
     yield world, sim, frame
     frame.close()
     sim.close()
@@ -137,8 +151,8 @@ def test_a_wrong_template_shows_as_the_frames_refusal(world):
 
 
 # --- faults ----------------------------------------------------------------------------------
-def test_silence_is_a_timeout_naming_device_port_and_bytes(rig):
-    world, sim, frame = rig
+def test_silence_is_a_timeout_naming_device_port_and_bytes(fault_rig):
+    world, sim, frame = fault_rig
     sim.faults.arm("no_reply", count=-1)
     t0 = time.monotonic()
     with pytest.raises(DeviceTimeout) as info:
@@ -151,8 +165,8 @@ def test_silence_is_a_timeout_naming_device_port_and_bytes(rig):
     assert frame.read().displacement_mm == pytest.approx(world.platen_displacement_mm(), abs=1e-3)
 
 
-def test_one_lost_reply_is_recovered_by_the_retry(rig):
-    world, sim, frame = rig
+def test_one_lost_reply_is_recovered_by_the_retry(fault_rig):
+    world, sim, frame = fault_rig
     sim.faults.arm("no_reply", count=1)
     frame.read()
     assert sim.faults.fired["no_reply"] == 1
@@ -171,25 +185,58 @@ def test_garbled_replies_are_shown(rig):
     frame.read()   # one garbled reply: the retry gets a clean one
 
 
-def test_a_slow_reply_within_the_timeout_is_fine(rig):
-    world, sim, frame = rig
-    sim.faults.arm("delay", seconds=0.1)
-    frame.read()
+def test_a_slow_reply_within_the_timeout_is_fine(world):
+    with LoadFrameSim(world, "scpi-style-lf") as sim:
+        # no retry: a first attempt that timed out would fail the read, not hide behind a retry
+        frame = SerialLoadFrame(sim.path, profile("scpi-style-lf", timeout_s=1.0, retries=0))
+        sim.faults.arm("delay", seconds=0.3)
+        t0 = time.monotonic()
+        r = frame.read()
+        elapsed = time.monotonic() - t0
+        frame.close()
+    assert elapsed >= 0.3 and sim.faults.fired["delay"] == 1
+    assert r.displacement_mm == pytest.approx(world.platen_displacement_mm(), abs=1e-5)
+
+
+def test_a_happy_path_rides_out_a_stalled_machine(world):
+    """A loaded machine can stall the fake for most of a second: on the happy-path settings
+    that is still an answer, not a timeout."""
+    with LoadFrameSim(world, "tinius-olsen-ascii") as sim:
+        frame = SerialLoadFrame(sim.path, profile("tinius-olsen-ascii"))
+        sim.faults.arm("delay", seconds=0.8)
+        r = frame.read()
+        frame.close()
+    assert r.displacement_mm == pytest.approx(world.platen_displacement_mm(), abs=1e-3)
 
 
 def test_a_late_reply_is_never_taken_for_the_next_answer(world):
     world.set_platen_rate(1.0)
-    world.clock.advance(90)   # displacement 1.5 mm, well away from the load's value
+    world.clock.advance(90)   # displacement 1.5 mm
     with LoadFrameSim(world, "tinius-olsen-ascii") as sim:
-        frame = SerialLoadFrame(sim.path, profile("tinius-olsen-ascii", timeout_s=0.2, retries=0))
+        frame = SerialLoadFrame(sim.path, profile("tinius-olsen-ascii",
+                                                  timeout_s=FAULT_TIMEOUT_S, retries=0))
         frame.read()
         sim.faults.arm("delay", seconds=0.3)   # between one and two timeouts
         with pytest.raises(DeviceTimeout):
-            frame.read()          # RP's reply arrives after the driver gave up
+            frame.read()          # RP's reply, saying 1500 µm, arrives after the driver gave up
+        world.clock.advance(60)   # the platen moves on to 2.5 mm: a stale reply would show
         r = frame.read()
         frame.close()
-    assert r.displacement_mm == pytest.approx(1.5, abs=1e-3)
+    assert r.displacement_mm == pytest.approx(2.5, abs=1e-3)
     assert r.load_kN == pytest.approx(world.axial_load_kN(), abs=1e-3)
+
+
+def test_the_serial_line_takes_the_time_a_real_one_does(world):
+    """A pty passes bytes at once; the fake frame keeps the line's pace (10 bits a byte)."""
+    with LoadFrameSim(world, "tinius-olsen-ascii", baudrate=2400) as sim:
+        frame = SerialLoadFrame(sim.path, profile("tinius-olsen-ascii"))
+        frame.read()
+        t0 = time.monotonic()
+        frame.read()              # RP\r → "0\r" at least, then RL\r → "0.0000\r"
+        elapsed = time.monotonic() - t0
+        frame.close()
+    char_s = 10 / 2400
+    assert elapsed >= (3 + 2 + 3 + 7) * char_s + 2 * 0.005
 
 
 def test_a_pulled_cable_is_a_connection_error_and_replugging_recovers(rig):
@@ -232,7 +279,8 @@ def test_a_port_that_does_not_exist(tmp_path):
     frame = SerialLoadFrame(str(tmp_path / "ttyUSB9"), profile("tinius-olsen-ascii"))
     with pytest.raises(DeviceConnectionError, match="ttyUSB9: cannot open the port"):
         frame.read()
-    with pytest.raises(DeviceConnectionError, match="next attempt in"):
+    with pytest.raises(DeviceConnectionError, match=r"port not open \(last error: cannot open the "
+                                                    r"port .*No such file.*\); next attempt in"):
         frame.read()
 
 

@@ -153,6 +153,9 @@ def test_nominal_crossing_test_separates_near_and_far_side_of_the_cell():
                       [-150.0, 0.0, 260.0], [300.0, 0.0, 40.0]])
     # beside the cell: clear; straight behind it: crosses; behind but above the tube: clear
     assert crosses(C, posts).tolist() == [False, False, True, False, False]
+    # from above the tube: straight down the axis is through the cell; staying above it is not
+    assert crosses(np.array([1.0, -2.0, 400.0]), np.array([[1.0, -2.0, -150.0], [1.0, 150.0, 300.0]])).tolist() \
+        == [True, False]
 
 
 @pytest.fixture(scope="module")
@@ -329,6 +332,9 @@ def test_rendered_set_detections(name):
     print(f"\n{name}: centre err RMS {np.sqrt((dc ** 2).mean()):.3f} mm, rot RMS {np.sqrt((da ** 2).mean()):.4f}°, "
           f"tie 3D RMS {np.sqrt((err ** 2).sum(1).mean()):.4f} mm, rms {res.rms_px:.3f} px, "
           f"err/σ {np.sqrt(((err / sig) ** 2).mean()):.2f}")
-    assert len(res.dropped) == 0
-    assert np.sqrt((dc ** 2).mean()) < 0.5
-    assert np.sqrt((err ** 2).sum(1).mean()) < 0.05
+    # quarter resolution: 0.023 mm / 8" poses and 0.029 mm tie corners measured (half: 0.008 mm,
+    # 2.6", 0.0034 mm)
+    assert len(res.dropped) == 0 and len(err) > 600
+    assert np.sqrt((dc ** 2).mean()) < 0.05 and np.sqrt((da ** 2).mean()) < 20 / 3600
+    assert np.sqrt((err ** 2).sum(1).mean()) < 0.04
+    assert 0.5 < np.sqrt(((err / sig) ** 2).mean()) < 2.0

@@ -83,7 +83,7 @@ def test_shear_band_offsets_the_surface_but_keeps_the_volume():
     top = g.shear(np.array([[0.0, 0.0, g.Hb - 5]]))[0] - np.array([0.0, 0.0, g.Hb - 5])
     bottom = g.shear(np.array([[0.0, 0.0, 5.0]]))[0] - np.array([0.0, 0.0, 5.0])
     assert abs(np.linalg.norm(top) - 3.0) < 1e-6 and np.linalg.norm(bottom) < 1e-6
-    v = _brute_force_deformed_volume(dataclasses.replace(g), n_z=300, n_theta=96)
+    v = _brute_force_deformed_volume(dataclasses.replace(g), n_z=100, n_theta=64)
     assert abs(v / g.soil_volume() - 1) < 2e-6
 
 

@@ -79,12 +79,14 @@ class SimCameraBackend:
         self.plugged = False
 
     def plug(self) -> None:
-        """Back on the USB bus, under a new device number: a new port."""
+        """Back on the USB bus, under a new device number: a new port (listed with the serial
+        number, as ``list_cameras(read_serials=True)`` lists a camera)."""
         if not self.plugged:
             self.plugged = True
             self.session = False
             self.replugs += 1
-            self.info = replace(self.info, port=f"{self._first_port}.{self.replugs}")
+            self.info = replace(self.info, port=f"{self._first_port}.{self.replugs}",
+                                serial=self.config.get("serialnumber", self.info.serial))
 
     def unhang(self) -> None:
         """Let a hung capture return now."""

@@ -13,7 +13,7 @@ Kinds (each fake's docstring says which it honours):
                        serial driver sees a wrong reply rather than silence)
     exception (code=)  Modbus exception response
     busy               camera: "I/O in progress" on capture
-    hang (seconds=)    camera: the next capture call blocks
+    hang (seconds=)    camera: the next capture call blocks (that long, or until unhang())
 
 Dropped connections and restarts are methods of each fake (``unplug``/``plug``,
 ``drop_connections``, ``restart``), because they act on the transport rather than on one reply.

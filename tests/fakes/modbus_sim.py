@@ -218,6 +218,13 @@ class ModbusSim:
         if not self._loop.is_running():
             return
         self.stop()
+
+        async def cancel_the_rest() -> None:   # e.g. a reply still held back by a delay
+            rest = [t for t in asyncio.all_tasks() if t is not asyncio.current_task()]
+            for t in rest:
+                t.cancel()
+            await asyncio.gather(*rest, return_exceptions=True)
+        self._run(cancel_the_rest())
         self._loop.call_soon_threadsafe(self._loop.stop)
         self._loop_thread.join(timeout=5)
         self._loop.close()
@@ -392,7 +399,8 @@ class ModbusSim:
                 end = start + pace.wire_s(len(data))
                 line_free = end + pace.gap_s
                 last = (from_device, end)
-                deliveries.append((end, from_device, data))
+                # a device knows a request has ended only after the silence that follows it
+                deliveries.append((end if from_device else line_free, from_device, data))
             now = time.monotonic()
             while deliveries and deliveries[0][0] <= now:
                 _, to_driver, data = deliveries.popleft()
