@@ -245,18 +245,20 @@ class _Problem:
         return S
 
 
-def _solve(prob: _Problem, R, t, X, loss, f_scale, q=None, max_iter=40, tol_mm=1e-4):
+def _solve(prob: _Problem, R, t, X, loss, f_scale, q=None, max_iter=40, tol_mm=1e-4,
+           loss_hessian=False):
     """Robust Levenberg–Marquardt with the points Schur-eliminated; ``q`` (N, 2) relative weights
     (1/variance, ~1) of the image coordinates, the loss acting on the weighted residuals.
-    Stops when no point or camera moves by more than ``tol_mm`` (rotations: tol_mm per metre)."""
+    Stops when no point or camera moves by more than ``tol_mm`` (rotations: tol_mm per metre).
+    ``loss_hessian``: use the loss's own curvature (Newton on the loss; converges in a few steps
+    near the optimum, overshoots far from it) instead of plain reweighting."""
     n, m = prob.n_img, prob.n_free
     fi, fp = prob.fi, prob.fp
     q = np.ones((len(prob.img), 2)) if q is None else q
 
     def cost_of(r):
-        """Cost, gradient weights (N, 2) and the loss's Hessian (N, 2, 2) in image coordinates:
-        along the weighted residual ρ' + 2 s ρ'' (≥ 0), across it ρ' — so that the steps converge
-        like Newton's on the loss, not like plain reweighting."""
+        """Cost, gradient weights (N, 2) and (``loss_hessian``) the loss's Hessian (N, 2, 2) in
+        image coordinates: along the weighted residual ρ' + 2 s ρ'' (≥ 0), across it ρ'."""
         rq = np.sqrt(q) * r
         s = np.einsum("ij,ij->i", rq, rq) / f_scale ** 2
         rho, d1, d2 = _robust(loss, s)
@@ -264,7 +266,8 @@ def _solve(prob: _Problem, R, t, X, loss, f_scale, q=None, max_iter=40, tol_mm=1
         u = rq / np.maximum(np.linalg.norm(rq, axis=1, keepdims=True), 1e-300)
         H = d1[:, None, None] * np.eye(2) + (along - d1)[:, None, None] * u[:, :, None] * u[:, None, :]
         sq = np.sqrt(q)
-        return 0.5 * f_scale ** 2 * rho.sum(), q * d1[:, None], H * sq[:, :, None] * sq[:, None, :]
+        Wm = H * sq[:, :, None] * sq[:, None, :] if loss_hessian else None
+        return 0.5 * f_scale ** 2 * rho.sum(), q * d1[:, None], Wm
 
     r, Jp, Jx = prob.residuals(R, t, X, jacobian=True)
     cost, w, Wm = cost_of(r)
@@ -565,7 +568,7 @@ def adjust(camera: CameraModel, detections: list[ImageDetections], layout: Targe
     marker = np.where(prob.pt < 0, (-prob.pt - 1) // 4, len(ctrl_ids) + tie_of // 4)
     n_params = 3.0 * np.bincount(len(ctrl_ids) + tie_used // 4, minlength=len(ctrl_ids) + len(sticker_ids))
     q = _marker_weights(r, w, marker, n_params) if per_marker_variance else None
-    R, t, X, r, Jp, Jx, w = _solve(prob, R, t, X, loss, f_scale, q=q)
+    R, t, X, r, Jp, Jx, w = _solve(prob, R, t, X, loss, f_scale, q=q, loss_hessian=True)
     for k, i in enumerate(imgs):
         poses[i] = Pose(R=R[k], t=t[k])
     sigma_sq, pose_sigma, tie_points, tie_sigma = _covariance(
