@@ -60,16 +60,22 @@ def _water_groups(layout: TargetLayout) -> set[int]:
     groups = layout.ids_by_group()
     ids = set(groups["pedestal"]) | set(groups["cap"])
     if layout.membrane_style == "aruco":
+        # a ChArUco sheet's own markers are left out: adding their corners to the sheet's
+        # X-corners made the sheared-sand volume worse (−0.042 % vs +0.020 % at half
+        # resolution; see the closing note of issue 3) — to be understood, not hidden
         ids |= set(groups["membrane"])
     return ids
 
 
 def water_observations(detections: list[ImageDetections], poses: list[Pose | None],
                        layout: TargetLayout):
-    """(keys, image index, point index, uv) of every usable water sighting."""
+    """(keys, image index, point index, uv) of every usable water sighting.
+
+    Markers in water are measured at their four corners (``marker:<id>:<k>``), which lie on
+    the curved surface and refine without bias; a marker's centre in the image is not the image
+    of any fixed point of it (the chord plane's centre moves under non-projective refraction).
+    A ChArUco sheet adds its inner chessboard corners (``corner:<id>``)."""
     water_ids = _water_groups(layout)
-    use_charuco_markers = False   # the sheet's corners are denser and unbiased
-    charuco_ids = set(layout.membrane.ids) if layout.membrane_style == "charuco" else set()
     keys: dict[str, int] = {}
     img, pid, uv = [], [], []
 
@@ -82,13 +88,29 @@ def water_observations(detections: list[ImageDetections], poses: list[Pose | Non
     for i, det in enumerate(detections):
         if poses[i] is None:
             continue
-        for mid, centre in zip(det.marker_ids, det.marker_centres):
-            if int(mid) in water_ids or (use_charuco_markers and int(mid) in charuco_ids):
-                add(i, marker_key(mid), centre)
+        for mid, quad in zip(det.marker_ids, det.marker_corners):
+            if int(mid) in water_ids and np.isfinite(quad).all():
+                for k in range(4):
+                    add(i, f"{marker_key(mid)}:{k}", quad[k])
         for cid, p in zip(det.corner_ids, det.corner_points):
             add(i, corner_key(cid), p)
     return (list(keys), np.array(img, int), np.array(pid, int),
             np.array(uv, float).reshape(-1, 2))
+
+
+def marker_centres_from_corners(points: dict[str, np.ndarray], sigma: dict[str, np.ndarray]):
+    """``marker:<id>`` = mean of its four triangulated corners (the chord-plane centre), for
+    markers whose four corners all resolved; σ of the mean from the corners' σ."""
+    groups: dict[str, list[str]] = {}
+    for key in points:
+        if key.count(":") == 2:
+            groups.setdefault(key.rsplit(":", 1)[0], []).append(key)
+    centres, sig = {}, {}
+    for base, ks in groups.items():
+        if len(ks) == 4:
+            centres[base] = np.mean([points[k] for k in ks], axis=0)
+            sig[base] = np.sqrt(np.sum([sigma[k] ** 2 for k in ks], axis=0)) / 4
+    return centres, sig
 
 
 def reconstruct(detections: list[ImageDetections], camera: CameraModel, layout: TargetLayout,
@@ -174,34 +196,39 @@ def reconstruct(detections: list[ImageDetections], camera: CameraModel, layout: 
             unresolved[key] = f"sightings disagree (RMS {rms[k]:.2f} px)"
     n_rays = np.bincount(pid, minlength=len(keys))
     points = {key: X[k] for k, key in enumerate(keys) if key not in unresolved}
-    say(f"targets: {len(points)} resolved, {len(unresolved)} unresolved")
+    key_index = {key: k for k, key in enumerate(keys)}
+    sig = {k: sigma[key_index[k]] for k in points}
+    centres, centre_sig = marker_centres_from_corners(points, sig)
+    points.update(centres)
+    sig.update(centre_sig)
+    say(f"targets: {len(points) - len(centres)} corners resolved ({len(centres)} whole markers), "
+        f"{len(unresolved)} unresolved")
 
     t = time.perf_counter()
-    model, surf = fit_surface(points, layout, rig.specimen)
+    model, surf = fit_surface(points, layout, rig.specimen, use_membrane_markers=False)
     timings["surface"] = time.perf_counter() - t
     warnings += list(surf.warnings)
 
-    # volume uncertainty: re-fit with the points drawn from their uncertainties
+    # volume uncertainty: re-fit with the corner points drawn from their uncertainties
     t = time.perf_counter()
     vol_sigma = float("nan")
     if options.volume_samples > 1:
         rng = np.random.default_rng(options.seed)
-        key_index = {key: k for k, key in enumerate(keys)}
+        measured = {k: p for k, p in points.items() if k not in centres}
         vols = []
         for _ in range(options.volume_samples):
-            drawn = {}
-            for key, p in points.items():
-                s = sigma[key_index[key]]
-                drawn[key] = p + (rng.normal(0.0, 1.0, 3) * s if np.isfinite(s).all() else 0.0)
-            vols.append(fit_surface(drawn, layout, rig.specimen)[1].soil_volume_mm3)
+            drawn = {k: p + (rng.normal(0.0, 1.0, 3) * sig[k] if np.isfinite(sig[k]).all() else 0.0)
+                     for k, p in measured.items()}
+            drawn.update(marker_centres_from_corners(drawn, {k: sig[k] for k in drawn})[0])
+            vols.append(fit_surface(drawn, layout, rig.specimen,
+                                    use_membrane_markers=False)[1].soil_volume_mm3)
         vol_sigma = float(np.std(vols, ddof=1))
     timings["volume_sigma"] = time.perf_counter() - t
     say(f"soil volume {surf.soil_volume_mm3:.1f} ± {vol_sigma:.1f} mm³")
-    key_index = {key: k for k, key in enumerate(keys)}
     return Reconstruction(
         bundle=bundle, cell=cell, cell_report=cell_report, points=points,
-        sigma={k: sigma[key_index[k]] for k in points},
+        sigma=sig,
         n_rays={k: int(n_rays[key_index[k]]) for k in keys},
-        point_rms_px={k: float(rms[key_index[k]]) for k in points},
+        point_rms_px={k: float(rms[key_index[k]]) for k in points if k in key_index},
         unresolved=unresolved, surface_model=model, surface=surf, volume_sigma_mm3=vol_sigma,
         timings_s=timings, warnings=warnings)

@@ -160,6 +160,12 @@ def membrane_targets(layout: TargetLayout) -> dict[str, _Target]:
         for i, c in enumerate(chess):
             row = rows - 1 - int(round(c[1] / cs.square_mm)) + 1   # bottom inner row = 0
             out[f"corner:{i}"] = _Target(f"corner:{i}", "corner", float(z_top - c[1]), row, 0.0)
+    # the four corners of every membrane marker ("marker:<id>:<k>", OpenCV order: top-left,
+    # top-right, bottom-right, bottom-left) are points ON the surface, at known heights
+    for key, t in list(out.items()):
+        if t.kind == "marker":
+            for k, dz in enumerate((t.half, t.half, -t.half, -t.half)):
+                out[f"{key}:{k}"] = _Target(f"{key}:{k}", "corner", t.Z + dz, -1, 0.0)
     return out
 
 
