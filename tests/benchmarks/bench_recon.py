@@ -1,0 +1,120 @@
+"""Reconstruction accuracy and speed on rendered photo sets, judged against their truth.
+
+    ./run bench                       (all benchmarks; renders the sets it needs into out/bench)
+    .venv/bin/python tests/benchmarks/bench_recon.py [--scale 0.5] [--sets charuco,aruco] [SET_DIR ...]
+
+For each set: volume error vs the simulation's true soil volume and the reported σ, the 3D RMS
+error of the membrane targets (corners of a ChArUco sheet or of ArUco markers) and of the
+pedestal/cap marker corners, and the time of decode + detection and of everything after it.
+The camera model given to the reconstruction is the simulated camera's own (calibration is
+benchmarked apart), the configs are the shipped ones. Truth is read by this script only.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+for _v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_v, "1")
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))
+
+import numpy as np  # noqa: E402
+
+
+def render_set(style: str, scale: float, out: Path, displacement_mm: float = 6.0) -> Path:
+    from tests.fakes.clock import SimClock
+    from tests.fakes.render import render_photo_set
+    from tests.fakes.world import default_world
+    if (out / "truth.json").exists():
+        return out
+    clock = SimClock(speed=None)
+    world = default_world(clock=clock, layout=style)
+    world.set_pressure_target("cell", 100.0)
+    clock.advance(60)
+    world.set_platen_rate(1.0)
+    clock.advance(displacement_mm * 60)
+    world.set_platen_rate(0.0)
+    world.set_valve_open(False)
+    print(f"rendering {style} set at scale {scale} into {out} ...", flush=True)
+    render_photo_set(world, out, scale=scale,
+                     progress=lambda i, n, s: print(f"\r  {i}/{n}", end="", flush=True))
+    print()
+    return out
+
+
+def evaluate(set_dir: Path) -> dict:
+    from photosoil_lab.config import load_config
+    from recon.camera import CameraModel
+    from recon.io import detect_photo_set, list_images
+    from recon.pipeline import reconstruct
+    from recon.rig import RigGeometry
+    from recon.targets import TargetLayout
+
+    truth = json.loads((set_dir / "truth.json").read_text())
+    style = truth["layout"]["membrane_style"]
+    layout = load_config(ROOT / "config" / f"targets.{style}.toml", TargetLayout)
+    rig = load_config(ROOT / "config" / "rig.geometry.sim.toml", RigGeometry)
+    camera = CameraModel(**truth["camera"])
+    t0 = time.perf_counter()
+    reads = detect_photo_set(list_images(set_dir), layout, workers=2)
+    t_detect = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    rec = reconstruct([r.detections for r in reads], camera, layout, rig)
+    t_after = time.perf_counter() - t1
+    V = truth["soil_volume_mm3"]
+    errs: dict[str, list] = {}
+    z: dict[str, list] = {}
+    for k, p in rec.points.items():
+        base = k.rsplit(":", 1)[0] if k.count(":") == 2 else k
+        t = truth["targets"].get(base)
+        if t is None or (k.startswith("marker:") and k.count(":") == 1):
+            continue
+        q = np.array(t["corners"][int(k[-1])] if k.count(":") == 2 else t["point"])
+        e = p - q
+        errs.setdefault(t["group"], []).append(float(np.linalg.norm(e)))
+        s = rec.sigma.get(k)
+        if s is not None and np.isfinite(s).all() and (s > 0).all():
+            z.setdefault(t["group"], []).extend((e / s).tolist())
+    out = {"set": set_dir.name, "style": style, "images": len(reads),
+           "volume_err_pct": 100 * (rec.surface.soil_volume_mm3 / V - 1),
+           "volume_sigma_pct": 100 * rec.volume_sigma_mm3 / V,
+           "faceted_err_pct": 100 * (rec.surface.faceted_volume_mm3 / V - 1),
+           "t_detect_s": t_detect, "t_after_s": t_after}
+    for g, e in errs.items():
+        e = np.array(e)
+        out[f"{g}_n"] = len(e)
+        out[f"{g}_rms_mm"] = float(np.sqrt(np.mean(e ** 2)))
+        out[f"{g}_err_over_sigma"] = float(np.sqrt(np.mean(np.square(z.get(g, [np.nan])))))
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("set_dirs", nargs="*", type=Path, help="existing rendered sets (default: render)")
+    ap.add_argument("--scale", type=float, default=0.5)
+    ap.add_argument("--sets", default="charuco,aruco")
+    ap.add_argument("--out", type=Path, default=ROOT / "out" / "bench")
+    args = ap.parse_args()
+    dirs = args.set_dirs or [render_set(s, args.scale, args.out / f"{s}_{args.scale}")
+                             for s in args.sets.split(",")]
+    print("reconstruction benchmark (requirements at half resolution: ChArUco RMS ≤ 0.010 mm and "
+          "volume ≤ 0.02 %; ArUco RMS ≤ 0.030 mm and volume ≤ 0.05 %; σ consistent within 2×)")
+    for d in dirs:
+        r = evaluate(d)
+        print(f"{r['set']} ({r['style']}, {r['images']} images): volume {r['volume_err_pct']:+.4f} % "
+              f"(reported σ {r['volume_sigma_pct']:.4f} %; faceted {r['faceted_err_pct']:+.3f} %)")
+        for g in ("membrane", "pedestal", "cap"):
+            if f"{g}_n" in r:
+                print(f"    {g:9} n={r[f'{g}_n']:4}  RMS {1000 * r[f'{g}_rms_mm']:.1f} µm  "
+                      f"RMS(error/σ) {r[f'{g}_err_over_sigma']:.2f}")
+        print(f"    time: decode+detect {r['t_detect_s']:.1f} s, after detection {r['t_after_s']:.2f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
