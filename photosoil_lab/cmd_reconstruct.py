@@ -50,6 +50,9 @@ def result_json(rec, reads, camera, elapsed: dict) -> dict:
                        "rms_px": rec.point_rms_px.get(k)} for k, p in rec.points.items()},
         "unresolved": rec.unresolved,
         "volume": {"soil_mm3": s.soil_volume_mm3, "sigma_mm3": rec.volume_sigma_mm3,
+                   "sigma_scope": "propagated from the targets' measurement uncertainty only; "
+                                  "the surface model's interpolation error (e.g. across a shear "
+                                  "band between target rows) is not yet included",
                    "faceted_mm3": s.faceted_volume_mm3},
         "sections": {"z_mm": s.section_z_mm, "area_mm2": s.section_area_mm2},
         "specimen": {"axis_point": s.axis_point, "axis_dir": s.axis_dir,
