@@ -35,6 +35,7 @@ class ReconOptions:
     max_point_rms_px: float = 1.0    # a water point whose sightings disagree more is rejected
     outlier_sigma: float = 4.0       # sightings beyond this many robust σ of all residuals …
     outlier_floor_px: float = 0.25   # … and beyond this many px are rejected before the final fit
+    ring_radius_tol_mm: float = 0.15  # pedestal/cap ring radius vs nominal before a warning
     volume_samples: int = 5          # Monte Carlo draws of the points for the volume's σ
     seed: int = 0
 
@@ -194,6 +195,15 @@ def reconstruct(detections: list[ImageDetections], camera: CameraModel, layout: 
             unresolved[key] = str(tri.reason[k]) if tri.reason[k] else "not resolved"
         elif np.isfinite(rms[k]) and rms[k] > options.max_point_rms_px:
             unresolved[key] = f"sightings disagree (RMS {rms[k]:.2f} px)"
+    # a wrong refractive index or wall thickness cannot be seen in air, only as water targets
+    # whose sightings no longer meet: compare their reprojection with the in-air bundle's
+    water_rms = float(np.nanmedian(rms)) if np.isfinite(rms).any() else float("nan")
+    if np.isfinite(water_rms) and water_rms > max(3.0 * bundle.rms_px, 0.3):
+        warnings.append(
+            f"refraction_residuals: water targets reproject with median RMS {water_rms:.2f} px "
+            f"against {bundle.rms_px:.2f} px in air: check n_water, n_acrylic and wall_mm in the "
+            "rig file (the volume is not trustworthy)")
+        say("WARNING: " + warnings[-1])
     n_rays = np.bincount(pid, minlength=len(keys))
     points = {key: X[k] for k, key in enumerate(keys) if key not in unresolved}
     key_index = {key: k for k, key in enumerate(keys)}
@@ -208,6 +218,17 @@ def reconstruct(detections: list[ImageDetections], camera: CameraModel, layout: 
     model, surf = fit_surface(points, layout, rig.specimen, use_membrane_markers=False)
     timings["surface"] = time.perf_counter() - t
     warnings += list(surf.warnings)
+    # the pedestal and cap are rigid parts of known size: a refractive index or wall thickness
+    # that is wrong scales the water side of the reconstruction and shows here first
+    nominal_r = rig.specimen.pedestal_diameter_mm / 2 if rig.specimen.pedestal_diameter_mm \
+        else rig.specimen.diameter_mm / 2 + rig.specimen.membrane_mm
+    for name, face in (("pedestal", model.bottom), ("cap", model.top)):
+        if face.measured and abs(face.ring_radius_mm - nominal_r) > options.ring_radius_tol_mm:
+            warnings.append(
+                f"ring_radius: the {name} ring measures {face.ring_radius_mm:.3f} mm in radius "
+                f"against {nominal_r:.3f} mm nominal: check n_water, n_acrylic and wall_mm in the "
+                "rig file, and the specimen's nominal size (the volume is not trustworthy)")
+            say("WARNING: " + warnings[-1])
 
     # volume uncertainty: re-fit with the corner points drawn from their uncertainties
     t = time.perf_counter()

@@ -30,6 +30,9 @@ class SpecimenNominal:
     diameter_mm: float = 71.0       # initial soil diameter
     height_mm: float = 137.0        # initial soil height
     membrane_mm: float = 0.3        # unstretched membrane thickness
+    # outer diameter where the pedestal and cap ring markers sit (default: the specimen's
+    # diameter plus two membrane thicknesses, i.e. markers on the membrane over the platens)
+    pedestal_diameter_mm: float | None = None
 
 
 @dataclass(frozen=True)

@@ -85,3 +85,28 @@ def test_unusable_input_gets_a_clear_error(photo_set, tmp_path, capsys):
     assert _run(d, d / "photos", camera=tmp_path / "full.toml") == 2
     assert "4928×3264" in capsys.readouterr().err
     del cam
+
+
+def test_a_corrupt_image_is_left_out_with_a_warning(photo_set, tmp_path, capsys):
+    d, truth = photo_set
+    photos = tmp_path / "photos"
+    shutil.copytree(d / "photos", photos)
+    (photos / "img_999.png").write_bytes(b"\x89PNG\r\n\x1a\n not really an image")
+    assert _run(d, photos, out=tmp_path / "out") == 0
+    assert "cannot decode" in capsys.readouterr().err
+    res = json.loads((tmp_path / "out" / "result.json").read_text())
+    assert len(res["images"]) == len(truth["images"])
+
+
+def test_missing_control_targets_and_a_wrong_refractive_index_are_named(photo_set, tmp_path, capsys):
+    d, _ = photo_set
+    no_control = tmp_path / "targets.toml"
+    no_control.write_text("control = []\n"
+                          + (CONFIG / "targets.charuco.toml").read_text().split("[[control]]")[0])
+    assert _run(d, d / "photos", targets=no_control, out=tmp_path / "a") == 2
+    assert "no control markers" in capsys.readouterr().err
+    wrong = tmp_path / "rig.toml"
+    wrong.write_text((CONFIG / "rig.geometry.sim.toml").read_text().replace("n_water = 1.333", "n_water = 1.40"))
+    assert _run(d, d / "photos", rig=wrong, out=tmp_path / "b") == 0
+    res = json.loads((tmp_path / "b" / "result.json").read_text())
+    assert any(w.startswith("ring_radius") for w in res["diagnostics"]["warnings"])
