@@ -31,6 +31,7 @@ class ReconstructionError(ValueError):
 @dataclass(frozen=True)
 class ReconOptions:
     refine: bool = True              # reprojection refinement through the cell after Eq. 28
+    refine_cell: bool = False        # … jointly with the cell quadric (sticker fit as its prior)
     min_rays: int = 3
     max_point_rms_px: float = 1.0    # a water point whose sightings disagree more is rejected
     outlier_sigma: float = 4.0       # sightings beyond this many robust σ of all residuals …
@@ -169,8 +170,13 @@ def reconstruct(detections: list[ImageDetections], camera: CameraModel, layout: 
         keep = np.isfinite(X).all(1)[pid]
         for round_ in range(2):
             ok = np.isfinite(X).all(1)
+            prior = None
+            if options.refine_cell and cell_report.get("param_cov") is not None:
+                prior = (np.array(cell_report["params"]), np.array(cell_report["param_cov"]))
             ref = refine_through_cell(np.where(ok[:, None], X, 0.0), img[keep], pid[keep], uv[keep],
-                                      camera, poses, cell, ns, min_rays=options.min_rays)
+                                      camera, poses, cell, ns, min_rays=options.min_rays,
+                                      fit_cell=prior is not None, cell_prior=prior,
+                                      z_ref_mm=cell_report.get("z_ref_mm"))
             if round_ == 1:
                 break
             # reject sightings far off their point's reprojection (partly hidden or grazing
@@ -184,6 +190,8 @@ def reconstruct(detections: list[ImageDetections], camera: CameraModel, layout: 
             if not bad.any():
                 break
         n_rejected = int(np.flatnonzero(~keep).size)
+        if options.refine_cell:
+            cell = ref.cell
         good = np.isfinite(ref.points).all(1)
         X = np.where(good[:, None], ref.points, np.nan)
         sigma, rms = ref.sigma, ref.rms_px

@@ -47,7 +47,7 @@ def render_set(style: str, scale: float, out: Path, displacement_mm: float = 6.0
     return out
 
 
-def evaluate(set_dir: Path) -> dict:
+def evaluate(set_dir: Path, options=None) -> dict:
     from photosoil_lab.config import load_config
     from recon.camera import CameraModel
     from recon.io import detect_photo_set, list_images
@@ -64,7 +64,8 @@ def evaluate(set_dir: Path) -> dict:
     reads = detect_photo_set(list_images(set_dir), layout, workers=2)
     t_detect = time.perf_counter() - t0
     t1 = time.perf_counter()
-    rec = reconstruct([r.detections for r in reads], camera, layout, rig)
+    from recon.pipeline import ReconOptions
+    rec = reconstruct([r.detections for r in reads], camera, layout, rig, options or ReconOptions())
     t_after = time.perf_counter() - t1
     V = truth["soil_volume_mm3"]
     errs: dict[str, list] = {}
@@ -99,13 +100,15 @@ def main() -> int:
     ap.add_argument("--scale", type=float, default=0.5)
     ap.add_argument("--sets", default="charuco,aruco")
     ap.add_argument("--out", type=Path, default=ROOT / "out" / "bench")
+    ap.add_argument("--refine-cell", action="store_true", help="refine the cell jointly with the points")
     args = ap.parse_args()
     dirs = args.set_dirs or [render_set(s, args.scale, args.out / f"{s}_{args.scale}")
                              for s in args.sets.split(",")]
     print("reconstruction benchmark (requirements at half resolution: ChArUco RMS ≤ 0.010 mm and "
           "volume ≤ 0.02 %; ArUco RMS ≤ 0.030 mm and volume ≤ 0.05 %; σ consistent within 2×)")
     for d in dirs:
-        r = evaluate(d)
+        from recon.pipeline import ReconOptions
+        r = evaluate(d, ReconOptions(refine_cell=args.refine_cell))
         print(f"{r['set']} ({r['style']}, {r['images']} images): volume {r['volume_err_pct']:+.4f} % "
               f"(reported σ {r['volume_sigma_pct']:.4f} %; faceted {r['faceted_err_pct']:+.3f} %)")
         for g in ("membrane", "pedestal", "cap"):
