@@ -161,11 +161,38 @@ def periodic_triangulation(XZ: np.ndarray, circumference: float, max_edge_ratio:
     s = dl.simplices
     v = rep[s]
     edges = np.linalg.norm(v[:, [1, 2, 0]] - v, axis=2)
-    area = 0.5 * np.abs(np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]))
+    e1, e2 = v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]
+    area = 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
     ok = (edges.max(axis=1) <= max_edge_ratio * np.median(edges)) & (area > 1e-9 * np.median(area) + 1e-12)
     cx = v[:, :, 0].mean(axis=1)
     main = ok & (cx >= 0.0) & (cx < circumference)
     return index[s[main]], dl, index, ok
+
+
+def _locate_on_grid(tri_xy: np.ndarray, gx: np.ndarray, gz: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Triangle (index into tri_xy (M, 3, 2)) holding each node of the grid gz × gx (gx, gz
+    increasing) and its barycentric coordinates: (n_z, n_x) ints (−1: none), (n_z, n_x, 3).
+
+    Raster-style, each triangle visits only the grid nodes in its bounding box (scipy's
+    find_simplex crawls erratically, up to seconds, on the co-circular Delaunay of a target grid)."""
+    owner = np.full((len(gz), len(gx)), -1)
+    bary = np.zeros((len(gz), len(gx), 3))
+    lo, hi = tri_xy.min(axis=1), tri_xy.max(axis=1)
+    i0, i1 = np.searchsorted(gx, lo[:, 0] - 1e-9), np.searchsorted(gx, hi[:, 0] + 1e-9)
+    j0, j1 = np.searchsorted(gz, lo[:, 1] - 1e-9), np.searchsorted(gz, hi[:, 1] + 1e-9)
+    a = tri_xy[:, 0]
+    inv = np.linalg.inv(np.stack([tri_xy[:, 1] - a, tri_xy[:, 2] - a], axis=-1))
+    for t in np.flatnonzero((i1 > i0) & (j1 > j0)):
+        X, Z = np.meshgrid(gx[i0[t]:i1[t]], gz[j0[t]:j1[t]])
+        lam = np.einsum("ij,...j->...i", inv[t], np.stack([X - a[t, 0], Z - a[t, 1]], axis=-1))
+        w = np.concatenate([1 - lam.sum(axis=-1, keepdims=True), lam], axis=-1)
+        inside = w.min(axis=-1) >= -1e-9
+        o = owner[j0[t]:j1[t], i0[t]:i1[t]]
+        b = bary[j0[t]:j1[t], i0[t]:i1[t]]
+        o[inside] = t
+        b[inside] = w[inside]
+    return owner, bary
 
 
 def _unrolled_edges(cyl: np.ndarray, tri: np.ndarray) -> np.ndarray:
@@ -282,19 +309,17 @@ def local_strains(ref_points: dict[str, np.ndarray], cur_points: dict[str, np.nd
     theta_deg = (np.arange(n_theta) + 0.5) * (360.0 / n_theta)
     z_mm = np.linspace(XZ[:, 1].min(), XZ[:, 1].max(), n_z)
     gX = np.mod(theta_deg - theta0, 360.0) / 360.0 * circumference
-    G = np.stack(np.broadcast_arrays(gX[None, :], z_mm[:, None]), axis=-1).reshape(-1, 2)
-    simplex = dl.find_simplex(G)
-    valid = simplex >= 0
-    valid[valid] = ok[simplex[valid]]
-    T = dl.transform[simplex[valid]]
-    b = np.einsum("gij,gj->gi", T[:, :2], G[valid] - T[:, 2])
-    bary = np.column_stack([b, 1 - b.sum(axis=1)])
-    nodes = index[dl.simplices[simplex[valid]]]
+    order = np.argsort(gX)
+    owner, bary = _locate_on_grid(dl.points[dl.simplices[ok]], gX[order], z_mm)
+    nodes = index[dl.simplices[ok]]
     maps = []
     for node_values in (node_v, node_c, node_s):
-        m = np.full(len(G), np.nan)
-        m[valid] = np.sum(bary * node_values[nodes], axis=1)
-        maps.append(m.reshape(n_z, n_theta))
+        m = np.full((n_z, n_theta), np.nan)
+        hit = owner >= 0
+        vals = np.full(owner.shape, np.nan)
+        vals[hit] = np.sum(bary[hit] * node_values[nodes[owner[hit]]], axis=1)
+        m[:, order] = vals
+        maps.append(m)
     per_tri["triangles"] = tri
     per_tri["material_XZ"] = XZ
     return StrainField(theta_deg=theta_deg, z_mm=z_mm, vertical=maps[0], circumferential=maps[1],
