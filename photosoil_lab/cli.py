@@ -16,6 +16,7 @@ SUBCOMMANDS = (
     "photosoil_lab.cmd_demo",
     "photosoil_lab.cmd_calibrate",
     "photosoil_lab.cmd_reconstruct",
+    "photosoil_lab.cmd_strain",
     "photosoil_lab.cmd_devices",
 )
 
