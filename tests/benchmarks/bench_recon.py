@@ -26,7 +26,8 @@ sys.path.insert(0, str(ROOT))
 import numpy as np  # noqa: E402
 
 
-def render_set(style: str, scale: float, out: Path, displacement_mm: float = 6.0) -> Path:
+def render_set(style: str, scale: float, out: Path, displacement_mm: float = 6.0,
+               jpeg: bool = False) -> Path:
     from tests.fakes.clock import SimClock
     from tests.fakes.render import render_photo_set
     from tests.fakes.world import default_world
@@ -41,7 +42,7 @@ def render_set(style: str, scale: float, out: Path, displacement_mm: float = 6.0
     world.set_platen_rate(0.0)
     world.set_valve_open(False)
     print(f"rendering {style} set at scale {scale} into {out} ...", flush=True)
-    render_photo_set(world, out, scale=scale,
+    render_photo_set(world, out, scale=scale, jpeg=jpeg,
                      progress=lambda i, n, s: print(f"\r  {i}/{n}", end="", flush=True))
     print()
     return out
@@ -99,11 +100,12 @@ def main() -> int:
     ap.add_argument("set_dirs", nargs="*", type=Path, help="existing rendered sets (default: render)")
     ap.add_argument("--scale", type=float, default=0.5)
     ap.add_argument("--sets", default="charuco,aruco")
+    ap.add_argument("--jpeg", action="store_true", help="render JPEG photos (the speed case: --scale 1 --jpeg)")
     ap.add_argument("--out", type=Path, default=ROOT / "out" / "bench")
     ap.add_argument("--refine-cell", action="store_true", help="refine the cell jointly with the points")
     args = ap.parse_args()
-    dirs = args.set_dirs or [render_set(s, args.scale, args.out / f"{s}_{args.scale}")
-                             for s in args.sets.split(",")]
+    dirs = args.set_dirs or [render_set(s, args.scale, args.out / f"{s}_{args.scale}{'_jpeg' if args.jpeg else ''}",
+                                        jpeg=args.jpeg) for s in args.sets.split(",")]
     print("reconstruction benchmark (requirements at half resolution: ChArUco RMS ≤ 0.010 mm and "
           "volume ≤ 0.02 %; ArUco RMS ≤ 0.030 mm and volume ≤ 0.05 %; σ consistent within 2×)")
     for d in dirs:
