@@ -34,16 +34,14 @@ def add_parser(sub) -> None:
 
 def _calibrate(world, out: Path, scale: float) -> Path:
     from photosoil_lab.cmd_calibrate import write_camera_file
+    from photosoil_lab.config import load_config
     from recon.calibration import CalibrationBoard, calibrate_charuco, detect_board
     from recon.io import list_images, read_gray
-    from tests.fakes.calibration import CalibrationBoard as SimBoard
     from tests.fakes.calibration import render_calibration_set
 
-    sim_board = SimBoard()
-    render_calibration_set(world, out, n=14, scale=scale, board=sim_board)
-    board = CalibrationBoard(squares_x=sim_board.squares_x, squares_y=sim_board.squares_y,
-                             square_mm=sim_board.square_mm, marker_mm=sim_board.marker_mm,
-                             dictionary=sim_board.dictionary, first_id=sim_board.first_id)
+    board = load_config(Path(__file__).resolve().parents[1] / "config" / "calibration-board.toml",
+                        CalibrationBoard)
+    render_calibration_set(world, out, n=14, scale=scale, board=board)
     images = [read_gray(p) for p in list_images(out)]
     h, w = images[0].shape
     result = calibrate_charuco([detect_board(img, board) for img in images], board, (w, h))

@@ -8,7 +8,8 @@ import cv2
 import numpy as np
 import pytest
 
-from tests.fakes.calibration import CalibrationBoard, render_calibration_set
+from recon.calibration import CalibrationBoard
+from tests.fakes.calibration import render_calibration_set
 from tests.fakes.cell import refract
 from tests.fakes.render import render_view, scene_of
 from tests.fakes.scene import TIR

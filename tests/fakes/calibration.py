@@ -7,11 +7,11 @@ same pixel pipeline (footprints, edge supersampling, blur, noise). Board frame: 
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from recon.calibration import CalibrationBoard  # the printed board: product data, as CameraModel
 from recon.camera import Pose
 from tests.fakes.render import expose, render_reflectance, write_image
 from tests.fakes.textures import CharucoTexture
@@ -22,19 +22,12 @@ BOARD, BEYOND = 1, 0
 TABLE_GREY = 0.35
 
 
-@dataclass(frozen=True)
-class CalibrationBoard:
-    squares_x: int = 11
-    squares_y: int = 8
-    square_mm: float = 20.0
-    marker_mm: float = 15.0
-    dictionary: str = "DICT_5X5_1000"
-    first_id: int = 0
-
-
 class BoardScene:
     def __init__(self, board: CalibrationBoard, R_board: np.ndarray, t_board: np.ndarray):
         """Board → world: X = R_board @ x_board + t_board."""
+        if board.legacy_pattern:
+            raise ValueError("the simulated board is OpenCV's current CharucoBoard pattern; "
+                             "legacy_pattern boards are not rendered")
         self.board = board
         self.R, self.t = R_board, t_board
         self.texture = CharucoTexture(board.squares_x, board.squares_y, board.square_mm,
