@@ -122,8 +122,7 @@ def reconstruct(detections: list[ImageDetections], camera: CameraModel, layout: 
     timings: dict[str, float] = {}
     warnings: list[str] = []
     t0 = time.perf_counter()
-    oriented = [d for d in detections]
-    bundle = adjust(camera, oriented, layout, rig.cell)
+    bundle = adjust(camera, detections, layout, rig.cell)
     timings["bundle"] = time.perf_counter() - t0
     n_ok = sum(p is not None for p in bundle.poses)
     say(f"poses: {n_ok}/{len(detections)} images oriented, RMS {bundle.rms_px:.3f} px")
@@ -203,15 +202,6 @@ def reconstruct(detections: list[ImageDetections], camera: CameraModel, layout: 
             unresolved[key] = str(tri.reason[k]) if tri.reason[k] else "not resolved"
         elif np.isfinite(rms[k]) and rms[k] > options.max_point_rms_px:
             unresolved[key] = f"sightings disagree (RMS {rms[k]:.2f} px)"
-    # a wrong refractive index or wall thickness cannot be seen in air, only as water targets
-    # whose sightings no longer meet: compare their reprojection with the in-air bundle's
-    water_rms = float(np.nanmedian(rms)) if np.isfinite(rms).any() else float("nan")
-    if np.isfinite(water_rms) and water_rms > max(3.0 * bundle.rms_px, 0.3):
-        warnings.append(
-            f"refraction_residuals: water targets reproject with median RMS {water_rms:.2f} px "
-            f"against {bundle.rms_px:.2f} px in air: check n_water, n_acrylic and wall_mm in the "
-            "rig file (the volume is not trustworthy)")
-        say("WARNING: " + warnings[-1])
     n_rays = np.bincount(pid, minlength=len(keys))
     points = {key: X[k] for k, key in enumerate(keys) if key not in unresolved}
     key_index = {key: k for k, key in enumerate(keys)}

@@ -663,7 +663,6 @@ def _ring_rows(points, layout: TargetLayout, model: SurfaceModel) -> list[np.nda
     """Rows of raw target points for the faceted mesh, bottom to top: the pedestal ring moved to
     its face, the membrane rows (ArUco rings / ChArUco corner rows), the cap ring moved to its face."""
     rows: list[np.ndarray] = []
-    d = model.axis_dir
     for ring, face, sign in ((layout.pedestal, model.bottom, 1.0), (layout.cap, model.top, -1.0)):
         P = np.array([points[f"marker:{i}"] for i in ring.ids if f"marker:{i}" in points])
         if face.measured and len(P) >= 3:

@@ -137,7 +137,6 @@ def test_with_unit_indices_the_forward_model_is_the_pinhole():
 
 def test_forward_model_inverts_the_backward_trace():
     cell = _cell()
-    cam = _camera()
     poses = _ring_cameras(3, [600.0, 900.0], [40.0, 120.0])
     P = _membrane_points(300, np.random.default_rng(4))
     for pose in poses:

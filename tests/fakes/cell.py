@@ -31,7 +31,7 @@ class Quadric:
 
 def lame_ratio(r_in: float, r_out: float, poisson: float) -> float:
     """u(r_in)/u(r_out) for a thick tube under internal pressure (plane stress)."""
-    a2, b2 = r_in * r_in, r_out * r_out
+    b2 = r_out * r_out
     u = lambda r: (1 - poisson) * r + (1 + poisson) * b2 / r  # noqa: E731 (common factor dropped)
     return u(r_in) / u(r_out)
 
