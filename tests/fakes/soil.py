@@ -1,6 +1,6 @@
 """Simulated soil specimens: the constitutive truth behind the simulated triaxial world.
 
-Two deterministic, cheap, step-size-independent models that a simulated load frame, pressure
+Deterministic, cheap, step-size-independent models that a simulated load frame, pressure
 controllers and valve drive through one call, ``advance``:
 
 - ``DrainedSand`` — model (a): saturated dense fine sand (Ottawa-like) in drained shearing, the
@@ -8,6 +8,8 @@ controllers and valve drive through one call, ``advance``:
 - ``UnsaturatedSoil`` — model (b): a silt / clayey sand under axis translation (pore-air and
   pore-water pressures set separately), with suction equalisation over hours, consolidation under
   net stress over tens of minutes and slow drained shearing at constant suction.
+- ``RigidSpecimen`` — the paper's stainless-steel cylinder (§5.3.1): at 600 kPa its volumetric
+  strain is < 1e-5, so it is taken as exactly rigid: no strain, no volume change, no flow.
 
 Units: pressures kPa, lengths mm, volumes mm³, time s. Strains are dimensionless fractions.
 Sign conventions: axial strain ε_a = ΔH/H0 with shortening positive; volumetric strain
@@ -304,6 +306,38 @@ class DrainedSand(_Specimen):
                                           p.unload_modulus_factor * e_i)
         if s3 > 0.0:
             self._record_peak(self.peak_strain(s3), p.slip_ratio)
+
+
+# =============================================================================================
+# rigid reference specimen (the paper's stainless-steel cylinder)
+# =============================================================================================
+
+class RigidSpecimen(_Specimen):
+    """A machined steel cylinder: it keeps its shape and volume under any cell pressure.
+
+    Nothing advances: axial strain, volumetric strain, water flow and slip stay 0 whatever the
+    pressures, and a platen pushed against it does not shorten it (the load frame's travel is
+    taken up by the frame and the cylinder's elastic strain, < 1e-5, is neglected). The deviator
+    reads 0: nobody shears the reference cylinder.
+    """
+
+    def __init__(self, height_mm: float, diameter_mm: float) -> None:
+        super().__init__(height_mm, diameter_mm, void_ratio0=0.0)
+
+    @property
+    def suction_kPa(self) -> float:
+        return 0.0
+
+    @property
+    def degree_of_saturation(self) -> float:
+        return 1.0
+
+    def advance(self, dt_s: float, d_axial_mm: float, *, cell_kPa: float, pore_water_kPa: float,
+                pore_air_kPa: float, drainage_open: bool) -> None:
+        _check_finite(dt_s=dt_s, d_axial_mm=d_axial_mm, cell_kPa=cell_kPa,
+                      pore_water_kPa=pore_water_kPa, pore_air_kPa=pore_air_kPa)
+        if dt_s < 0:
+            raise ValueError(f"RigidSpecimen.advance: dt_s={dt_s} s is negative; time only runs forward")
 
 
 # =============================================================================================

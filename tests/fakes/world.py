@@ -56,6 +56,8 @@ def make_soil(kind: str, diameter_mm: float, height_mm: float):
     from tests.fakes import soil
     if kind == "sand":
         return soil.DrainedSand(height_mm=height_mm, diameter_mm=diameter_mm)
+    if kind == "rigid":
+        return soil.RigidSpecimen(height_mm=height_mm, diameter_mm=diameter_mm)
     return soil.UnsaturatedSoil(height_mm=height_mm, diameter_mm=diameter_mm)
 
 
@@ -256,7 +258,11 @@ class World:
 def build_specimen(config: WorldConfig, axial_strain: float, volume_mm3: float,
                    slip_mm: float) -> SpecimenGeometry:
     """The specimen's shape for a soil state: height from the axial strain, slip from the
-    shear band, and a barrel whose amplitude makes the integrated soil volume equal ``volume_mm3``."""
+    shear band, and a barrel whose amplitude makes the integrated soil volume equal ``volume_mm3``.
+
+    A rigid specimen (``config.soil == "rigid"``) has no barrel and no slip whatever the state:
+    its shape is the configured one (a plain cylinder unless ``prep_bulge_mm`` with e2/e3 give it
+    a machined imperfection) and its volume is that shape's integral; ``volume_mm3`` is unused."""
     sp = config.specimen
     R0, H0 = sp.diameter_mm / 2, sp.height_mm
     dip, az = np.deg2rad(sp.band_dip_deg), np.deg2rad(sp.band_azimuth_deg)
@@ -272,6 +278,8 @@ def build_specimen(config: WorldConfig, axial_strain: float, volume_mm3: float,
                 R=rotation_xy(sp.tilt_deg), pedestal_radius=R0 + sp.membrane_mm,
                 pedestal_height=sp.pedestal_height_mm, cap_radius=R0 + sp.membrane_mm,
                 cap_height=sp.cap_height_mm, ram_radius=sp.ram_radius_mm)
+    if config.soil == "rigid":
+        return SpecimenGeometry(**{**base, "Hb": H0, "slip": 0.0})
     # V(b) is exactly quadratic in the amplitude b = bulge + prep: solve V(b) = volume.
     vols = [SpecimenGeometry(**{**base, "bulge": b - sp.prep_bulge_mm}).soil_volume() for b in (-1.0, 0.0, 1.0)]
     c2 = 0.5 * (vols[2] + vols[0]) - vols[1]
@@ -283,7 +291,8 @@ def build_specimen(config: WorldConfig, axial_strain: float, volume_mm3: float,
 
 def default_world(clock: SimClock | None = None, soil: str = "sand", layout: str | TargetLayout = "charuco",
                   config: WorldConfig | None = None) -> World:
-    """The embedded demo world: sheared-sand specimen in the paper's 6.5" cell."""
+    """The embedded demo world: sheared-sand specimen in the paper's 6.5" cell (``soil``:
+    "sand", "unsaturated" or "rigid"; a ``config`` of its own for any other world)."""
     from dataclasses import replace
     config = config or WorldConfig()
     if soil != config.soil:

@@ -102,7 +102,7 @@ class PressureConfig:
 
 @dataclass(frozen=True)
 class WorldConfig:
-    soil: Literal["sand", "unsaturated"] = "sand"
+    soil: Literal["sand", "unsaturated", "rigid"] = "sand"
     specimen: SpecimenConfig = field(default_factory=SpecimenConfig)
     cell: CellConfig = field(default_factory=CellConfig)
     camera: CameraConfig = field(default_factory=CameraConfig)

@@ -1,0 +1,111 @@
+"""Benchmark scenarios of the simulated world: a rigid steel cylinder, an eccentric tilted
+specimen, unseen layouts — and the config files the product is given for them."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from photosoil_lab.config import load_config
+from recon.rig import RigGeometry
+from recon.targets import TargetLayout
+from tests.benchmarks.scenarios import SCENARIOS, STEEL_VOLUME_MM3, write_product_files, world_of
+from tests.fakes.truth import target_truth
+
+
+def _steel(kPa: int, style: str = "aruco"):
+    return world_of(SCENARIOS[f"steel_{style}_{kPa}"])
+
+
+def test_the_steel_cylinder_is_the_papers_volume_and_does_not_change_under_pressure():
+    w0, w600 = _steel(0), _steel(600)
+    g0, g600 = w0.specimen_geometry(), w600.specimen_geometry()
+    R, H = g0.R0, g0.H0
+    assert abs(g0.soil_volume() / (np.pi * R * R * H) - 1) < 1e-9          # an exact cylinder
+    assert abs(g0.soil_volume() / STEEL_VOLUME_MM3 - 1) < 1e-4             # paper: 222.039 cm³
+    assert g600.soil_volume() == g0.soil_volume() and g600.height == g0.height
+    assert g600.bulge == 0.0 and g600.slip == 0.0
+    assert w600.soil.volume_mm3 == w600.soil.volume0_mm3
+    assert w600.controller_volume_mm3("back") == w0.controller_volume_mm3("back")
+
+
+def test_the_4_inch_cell_grows_about_0_3_mm_at_600_kPa_while_the_steel_stays():
+    r = {kPa: np.sqrt(_steel(kPa).cell_geometry().outer.C) for kPa in (0, 600)}
+    assert abs(r[0] - 50.8) < 1e-9
+    assert 0.25 < r[600] - r[0] < 0.35
+
+
+def test_a_rigid_specimen_is_not_shortened_by_the_platen():
+    w = _steel(0)
+    before = w.specimen_geometry()
+    w.set_platen_rate(1.0)
+    w.clock.advance(120)
+    after = w.specimen_geometry()
+    assert after.height == before.height and after.soil_volume() == before.soil_volume()
+
+
+def test_steel_targets_are_printed_on_the_steel_surface():
+    w = _steel(400)
+    spec = w.specimen_geometry()
+    truth = target_truth(w)
+    for group, radius in (("membrane", spec.R0), ("pedestal", spec.R0), ("cap", spec.R0)):
+        pts = np.array([t["centre"] for t in truth.values() if t["group"] == group])
+        p = spec.to_specimen(pts)
+        assert np.allclose(np.hypot(p[:, 0], p[:, 1]), radius, atol=1e-9)
+    assert sum(t["group"] == "membrane" for t in truth.values()) == 336     # 21 × 16
+    assert sum(t["group"] == "cell" for t in truth.values()) == 214         # 2 × 39 + 8 × 17
+
+
+def test_the_eccentric_specimen_is_4_mm_off_the_tilted_cells_axis():
+    w = world_of(SCENARIOS["eccentric_charuco"])
+    spec, cell = w.specimen_geometry(), w.cell_geometry()
+    p = cell.to_local(spec.origin[None, :])[0]     # pedestal-face centre in the cell's frame
+    assert abs(np.hypot(p[0], p[1]) - 4.0) < 0.05
+    tilt = lambda R: np.degrees(np.arccos(R[2, 2]))   # noqa: E731
+    assert abs(tilt(spec.R) - 1.0) < 0.05 and abs(tilt(cell.R) - 0.5) < 0.05
+    assert spec.slip > 0 and spec.bulge > 0        # the sheared sand
+
+
+@pytest.mark.parametrize("name", sorted(SCENARIOS))
+def test_product_files_read_back_and_hold_only_nominal_geometry(name, tmp_path):
+    sc = SCENARIOS[name]
+    paths = write_product_files(sc, tmp_path)
+    assert load_config(paths["targets"], TargetLayout) == sc.layout
+    rig = load_config(paths["rig"], RigGeometry)
+    assert rig == sc.rig
+    assert rig.cell.axis_xy_mm == (0.0, 0.0)                  # the true offset is not known
+    assert rig.cell.outer_radius_mm == sc.world.cell.outer_radius_mm   # catalogue size, no expansion
+    keys = " ".join(line.split("=")[0] for line in paths["rig"].read_text().splitlines()
+                    if line and not line.startswith("#"))
+    assert "tilt" not in keys and "offset" not in keys and "eccentric" not in keys
+
+
+def test_unseen_layouts_differ_from_the_shipped_ones():
+    shipped = TargetLayout()
+    for name in ("unseen_aruco4x4", "unseen_charuco6x6"):
+        L = SCENARIOS[name].layout
+        assert L.dictionary != shipped.dictionary
+        assert L.pedestal != shipped.pedestal and L.cap != shipped.cap and L.cell != shipped.cell
+        assert L.control != shipped.control and L.membrane != shipped.membrane
+    assert len(world_of(SCENARIOS["unseen_aruco4x4"]).stations) == 54
+    assert len(world_of(SCENARIOS["unseen_charuco6x6"]).stations) == 60
+
+
+@pytest.mark.parametrize("name", ["steel_charuco_0", "eccentric_aruco", "unseen_aruco4x4",
+                                  "unseen_charuco6x6"])
+def test_every_camera_frames_the_specimen_and_most_cell_stickers(name):
+    # straight lines of sight (refraction moves water targets by far less than the margins)
+    sc = SCENARIOS[name]
+    w = world_of(sc)
+    cam = w.camera_model()
+    truth = target_truth(w)
+    for c in range(len(sc.world.rig.camera_heights_mm)):
+        st = next(s for s in w.stations if s.camera == c)
+        pose = w.camera_pose(st.camera, st.azimuth_deg)
+        for group, need in (("membrane", 1.0), ("pedestal", 1.0), ("cap", 1.0), ("cell", 0.85)):
+            pts = np.array([np.array(t["corners"]).reshape(-1, 3) if "corners" in t else [t["point"]]
+                            for t in truth.values() if t["group"] == group], dtype=object)
+            P = np.vstack(list(pts)).astype(float)
+            uv = pose.project(cam, P)
+            inside = (uv[:, 0] > 0) & (uv[:, 0] < cam.width) & (uv[:, 1] > 0) & (uv[:, 1] < cam.height)
+            assert inside.mean() >= need, (name, c, group, inside.mean())
+
