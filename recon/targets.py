@@ -20,6 +20,56 @@ DICTIONARY_SIZES = {
 }
 
 
+def check_dictionary(dictionary: str) -> int:
+    """The number of markers in the OpenCV ArUco dictionary named ``dictionary``."""
+    if dictionary not in DICTIONARY_SIZES:
+        raise ValueError(f"dictionary = {dictionary!r}: expected one of "
+                         + ", ".join(DICTIONARY_SIZES))
+    return DICTIONARY_SIZES[dictionary]
+
+
+class CharucoGeometry:
+    """What an OpenCV ChArUco board is, for the membrane sheet and the calibration board alike.
+
+    A base for frozen dataclasses with fields ``squares_x``, ``squares_y``, ``square_mm``,
+    ``marker_mm`` and ``first_id``: squares_x × squares_y squares, a marker in each white one,
+    marker k with id first_id + k (OpenCV ``CharucoBoard`` order).
+    """
+
+    squares_x: int
+    squares_y: int
+    square_mm: float
+    marker_mm: float
+    first_id: int
+
+    def check_charuco_geometry(self, noun: str) -> None:
+        """Raise ValueError unless this is a drawable board; ``noun`` names it in the message."""
+        if self.squares_x < 3 or self.squares_y < 3:
+            raise ValueError(f"{noun} of {self.squares_x}×{self.squares_y} squares: "
+                             "expected at least 3×3")
+        if not 0 < self.marker_mm < self.square_mm:
+            raise ValueError(f"marker_mm = {self.marker_mm}: expected between 0 and square_mm "
+                             f"({self.square_mm})")
+
+    @property
+    def n_markers(self) -> int:
+        return (self.squares_x * self.squares_y) // 2
+
+    @property
+    def ids(self) -> range:
+        return range(self.first_id, self.first_id + self.n_markers)
+
+    def cv_charuco_board(self, dictionary: str, legacy_pattern: bool = False):
+        """This board as an OpenCV ``cv2.aruco.CharucoBoard`` with markers of ``dictionary``."""
+        import cv2  # here, not at the top: the layout itself needs no OpenCV
+        d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dictionary))
+        ids = np.arange(self.first_id, self.first_id + self.n_markers, dtype=np.int32)
+        board = cv2.aruco.CharucoBoard((int(self.squares_x), int(self.squares_y)),
+                                       float(self.square_mm), float(self.marker_mm), d, ids)
+        board.setLegacyPattern(bool(legacy_pattern))
+        return board
+
+
 @dataclass(frozen=True)
 class ArucoGrid:
     """Markers printed on the membrane in rings × columns (heights on the unstretched membrane)."""
@@ -48,7 +98,7 @@ class ArucoGrid:
 
 
 @dataclass(frozen=True)
-class CharucoSheet:
+class CharucoSheet(CharucoGeometry):
     """A ChArUco board (OpenCV ``CharucoBoard`` geometry) that wraps the membrane once.
 
     The sheet's x axis runs round the specimen from the seam (increasing azimuth), its y axis
@@ -64,19 +114,7 @@ class CharucoSheet:
     seam_deg: float = 0.0        # azimuth of the sheet's left edge in the specimen frame
 
     def __post_init__(self) -> None:
-        if self.squares_x < 3 or self.squares_y < 3:
-            raise ValueError(f"sheet of {self.squares_x}×{self.squares_y} squares: expected ≥ 3×3")
-        if not 0 < self.marker_mm < self.square_mm:
-            raise ValueError(f"marker_mm = {self.marker_mm}: expected between 0 and square_mm "
-                             f"({self.square_mm})")
-
-    @property
-    def n_markers(self) -> int:
-        return (self.squares_x * self.squares_y) // 2
-
-    @property
-    def ids(self) -> range:
-        return range(self.first_id, self.first_id + self.n_markers)
+        self.check_charuco_geometry("sheet")
 
     @property
     def width_mm(self) -> float:
@@ -197,10 +235,7 @@ class TargetLayout:
         ControlPost(centre_mm=(0.0, -140.0), first_id=640)))
 
     def __post_init__(self) -> None:
-        if self.dictionary not in DICTIONARY_SIZES:
-            raise ValueError(f"dictionary = {self.dictionary!r}: expected one of "
-                             + ", ".join(DICTIONARY_SIZES))
-        size = DICTIONARY_SIZES[self.dictionary]
+        size = check_dictionary(self.dictionary)
         seen: dict[int, str] = {}
         for group, ids in self.ids_by_group().items():
             for i in ids:
