@@ -7,7 +7,8 @@ For each set: volume error vs the simulation's true soil volume and the reported
 error of the membrane targets (corners of a ChArUco sheet or of ArUco markers) and of the
 pedestal/cap marker corners, and the time of decode + detection and of everything after it.
 The camera model given to the reconstruction is the simulated camera's own (calibration is
-benchmarked apart), the configs are the shipped ones. Truth is read by this script only.
+benchmarked apart), the configs are the shipped ones (``evaluate`` also takes a scenario's own
+layout and rig files: see bench_scenarios.py). Truth is read by this script only.
 """
 from __future__ import annotations
 
@@ -48,25 +49,41 @@ def render_set(style: str, scale: float, out: Path, displacement_mm: float = 6.0
     return out
 
 
-def evaluate(set_dir: Path, options=None) -> dict:
+def _config(value, default: Path, cls):
+    """A config object: given as one, as a TOML path, or (None) the shipped ``default`` file."""
     from photosoil_lab.config import load_config
+    if value is None or isinstance(value, (str, Path)):
+        return load_config(Path(value) if value is not None else default, cls)
+    if not isinstance(value, cls):
+        raise TypeError(f"expected a {cls.__name__} or the path of its TOML file, got {value!r}")
+    return value
+
+
+def evaluate(set_dir: Path, options=None, layout=None, rig=None, camera=None) -> dict:
+    """Reconstruct one rendered set and judge it against its truth.json.
+
+    ``layout`` / ``rig``: the target layout and nominal rig geometry the product is given — a
+    ``TargetLayout`` / ``RigGeometry``, the path of its TOML file, or None for the shipped
+    ``config/targets.<style>.toml`` and ``config/rig.geometry.sim.toml``. ``camera``: a
+    ``CameraModel`` (default: the simulated camera's own, from the truth). Only this function
+    reads the truth; the product sees the images and these three configs."""
     from recon.camera import CameraModel
     from recon.io import detect_photo_set, list_images
-    from recon.pipeline import reconstruct
+    from recon.pipeline import ReconOptions, reconstruct
     from recon.rig import RigGeometry
     from recon.targets import TargetLayout
 
     truth = json.loads((set_dir / "truth.json").read_text())
     style = truth["layout"]["membrane_style"]
-    layout = load_config(ROOT / "config" / f"targets.{style}.toml", TargetLayout)
-    rig = load_config(ROOT / "config" / "rig.geometry.sim.toml", RigGeometry)
-    camera = CameraModel(**truth["camera"])
+    layout = _config(layout, ROOT / "config" / f"targets.{style}.toml", TargetLayout)
+    rig = _config(rig, ROOT / "config" / "rig.geometry.sim.toml", RigGeometry)
+    camera = camera or CameraModel(**truth["camera"])
     t0 = time.perf_counter()
     reads = detect_photo_set(list_images(set_dir), layout, workers=2)
     t_detect = time.perf_counter() - t0
+    good = [r for r in reads if r.detections is not None]
     t1 = time.perf_counter()
-    from recon.pipeline import ReconOptions
-    rec = reconstruct([r.detections for r in reads], camera, layout, rig, options or ReconOptions())
+    rec = reconstruct([r.detections for r in good], camera, layout, rig, options or ReconOptions())
     t_after = time.perf_counter() - t1
     V = truth["soil_volume_mm3"]
     errs: dict[str, list] = {}
@@ -82,10 +99,16 @@ def evaluate(set_dir: Path, options=None) -> dict:
         s = rec.sigma.get(k)
         if s is not None and np.isfinite(s).all() and (s > 0).all():
             z.setdefault(t["group"], []).extend((e / s).tolist())
+    dropped = {i: r.error for i, r in enumerate(reads) if r.detections is None}
+    dropped.update({good[i].index: why for i, why in rec.bundle.dropped.items()})
     out = {"set": set_dir.name, "style": style, "images": len(reads),
+           "images_used": len(reads) - len(dropped), "dropped": dropped,
+           "volume_true_mm3": V, "volume_mm3": rec.surface.soil_volume_mm3,
            "volume_err_pct": 100 * (rec.surface.soil_volume_mm3 / V - 1),
            "volume_sigma_pct": 100 * rec.volume_sigma_mm3 / V,
            "faceted_err_pct": 100 * (rec.surface.faceted_volume_mm3 / V - 1),
+           "unresolved": len(rec.unresolved), "warnings": list(rec.warnings),
+           "bundle_rms_px": rec.bundle.rms_px,
            "t_detect_s": t_detect, "t_after_s": t_after}
     for g, e in errs.items():
         e = np.array(e)

@@ -137,8 +137,8 @@ def steel_rig() -> RigGeometry:
     cylinder's caliper size. No offsets, tilts or pressure expansion."""
     half = 4 * INCH
     return RigGeometry(
-        cell=CellNominal(outer_radius_mm=2 * INCH, wall_mm=0.24 * INCH, axis_xy_mm=(0.0, 0.0),
-                         z_range_mm=(STEEL_CELL_MID_Z - half, STEEL_CELL_MID_Z + half),
+        cell=CellNominal(outer_radius_mm=2 * INCH, wall_mm=round(0.24 * INCH, 4), axis_xy_mm=(0.0, 0.0),
+                         z_range_mm=(round(STEEL_CELL_MID_Z - half, 2), round(STEEL_CELL_MID_Z + half, 2)),
                          n_air=N_AIR, n_acrylic=N_ACRYLIC, n_water=N_WATER),
         specimen=SpecimenNominal(diameter_mm=STEEL_DIAMETER, height_mm=STEEL_HEIGHT, membrane_mm=0.0))
 
