@@ -50,14 +50,26 @@ def result_json(rec, reads, camera, elapsed: dict) -> dict:
                        "rms_px": rec.point_rms_px.get(k)} for k, p in rec.points.items()},
         "unresolved": rec.unresolved,
         "volume": {"soil_mm3": s.soil_volume_mm3, "sigma_mm3": rec.volume_sigma_mm3,
-                   "sigma_scope": "propagated from the targets' measurement uncertainty only; "
-                                  "the surface model's interpolation error (e.g. across a shear "
-                                  "band between target rows) is not yet included",
+                   "sigma_points_mm3": rec.volume_sigma_points_mm3,
+                   "sigma_model_mm3": rec.volume_sigma_model_mm3,
+                   "sigma_scope": "√(points² + model²): points = the targets' measurement "
+                                  "uncertainty propagated through the surface fit; model = the "
+                                  "surface's sampling error (grouped jackknife over the membrane "
+                                  "targets: a bulge or shear band the rows do not resolve)",
+                   "fourier_order": s.fourier_order,
                    "faceted_mm3": s.faceted_volume_mm3},
         "sections": {"z_mm": s.section_z_mm, "area_mm2": s.section_area_mm2},
         "specimen": {"axis_point": s.axis_point, "axis_dir": s.axis_dir,
                      "z_bottom_mm": s.z_bottom_mm, "z_top_mm": s.z_top_mm},
         "diagnostics": {"bundle_rms_px": b.rms_px, "excluded_refracted": b.excluded_refracted,
+                        "marker_sigma_check": {
+                            "factor": rec.marker_sigma_check.factor, "n": rec.marker_sigma_check.n,
+                            "observed_mm": rec.marker_sigma_check.observed_mm,
+                            "predicted_mm": rec.marker_sigma_check.predicted_mm,
+                            "applied": bool(rec.marker_sigma_check.factor > 1),
+                            "about": "pedestal/cap ring scatter about their circles vs the "
+                                     "points' σ; when > 1 every marker corner's σ in water was "
+                                     "multiplied by it"},
                         "surface_fit_rms_mm": s.fit_rms_mm, "timings_s": {**elapsed, **rec.timings_s},
                         "warnings": rec.warnings},
     }

@@ -22,6 +22,7 @@ from recon.rig import RigGeometry
 from recon.surface import SurfaceModel, SurfaceResult, fit_surface
 from recon.targets import TargetLayout
 from recon.triangulate import ray_distance_triangulate, refine_through_cell
+from recon.uncertainty import ScaleCheck, pooled, ring_circle_check, sighting_sigma
 
 
 class ReconstructionError(ValueError):
@@ -36,8 +37,17 @@ class ReconOptions:
     max_point_rms_px: float = 1.0    # a water point whose sightings disagree more is rejected
     outlier_sigma: float = 4.0       # sightings beyond this many robust σ of all residuals …
     outlier_floor_px: float = 0.25   # … and beyond this many px are rejected before the final fit
-    ring_radius_tol_mm: float = 0.15  # pedestal/cap ring radius vs nominal before a warning
-    volume_samples: int = 5          # Monte Carlo draws of the points for the volume's σ
+    # pedestal/cap ring radius vs nominal before a warning. The rings measure to a few µm (≤ 7.5
+    # µm off on every rendered set, quarter resolution included); a wall 1.65 mm too thin or thick
+    # moves them ≈ 35 µm and the volume ≈ 0.2 %. Set it to how well the platens' diameter is known
+    ring_radius_tol_mm: float = 0.02
+    # weight sightings by an image-noise model fitted to the residuals against the incidence
+    # angle (uncertainty.sighting_sigma). Measured on the half-resolution sand sets: ring
+    # corners 2.9 → 1.8 µm RMS, membrane corners and volumes unchanged, but the membrane's σ
+    # then shrink to a quarter of its errors (error/σ 2.1 → 4.2): off until that is understood
+    weight_by_obliquity: bool = False
+    volume_samples: int = 0          # > 1: the points' part of the volume σ by this many Monte
+                                     # Carlo refits instead of linear propagation (a check)
     seed: int = 0
 
 
@@ -53,7 +63,10 @@ class Reconstruction:
     unresolved: dict[str, str]               # key → reason
     surface_model: SurfaceModel | None
     surface: SurfaceResult | None
-    volume_sigma_mm3: float
+    volume_sigma_mm3: float                  # total: √(points² + model²)
+    volume_sigma_points_mm3: float           # from the points' uncertainties (Monte Carlo refits)
+    volume_sigma_model_mm3: float            # the surface's sampling error (grouped jackknife)
+    marker_sigma_check: ScaleCheck           # rings' scatter / σ; > 1 scaled the marker corners' σ
     timings_s: dict[str, float]
     warnings: list[str] = field(default_factory=list)
 
@@ -115,6 +128,29 @@ def marker_centres_from_corners(points: dict[str, np.ndarray], sigma: dict[str, 
     return centres, sig
 
 
+def _cos_incidence(X: np.ndarray, d_water: np.ndarray, cell: CellQuadric) -> np.ndarray:
+    """|cos| of the angle between each ray in water and the horizontal radial direction from
+    the cell axis at its point (≈ the target surface's normal for a specimen near the axis)."""
+    q = X - cell.centre
+    radial = q - np.outer(q @ cell.axis, cell.axis)
+    radial /= np.maximum(np.linalg.norm(radial, axis=1, keepdims=True), 1e-9)
+    d = d_water / np.linalg.norm(d_water, axis=1, keepdims=True)
+    return np.abs(np.einsum("ij,ij->i", radial, d))
+
+
+def _marker_sigma_check(centres: dict[str, np.ndarray], centre_sig: dict[str, np.ndarray],
+                        layout: TargetLayout) -> ScaleCheck:
+    """The rigid pedestal and cap rings' scatter about their circles against their σ
+    (recon/uncertainty.py), pooled over both rings."""
+    checks = []
+    for ring in (layout.pedestal, layout.cap):
+        keys = [marker_key(i) for i in ring.ids if marker_key(i) in centres]
+        if keys:
+            checks.append(ring_circle_check(np.array([centres[k] for k in keys]),
+                                            np.array([centre_sig[k] for k in keys])))
+    return pooled(checks)
+
+
 def reconstruct(detections: list[ImageDetections], camera: CameraModel, layout: TargetLayout,
                 rig: RigGeometry, options: ReconOptions = ReconOptions(),
                 progress=None) -> Reconstruction:
@@ -167,6 +203,7 @@ def reconstruct(detections: list[ImageDetections], camera: CameraModel, layout: 
         t = time.perf_counter()
         poses = [p if p is not None else Pose(np.eye(3), np.zeros(3)) for p in bundle.poses]
         keep = np.isfinite(X).all(1)[pid]
+        obs_sigma = None
         for round_ in range(2):
             ok = np.isfinite(X).all(1)
             prior = None
@@ -175,7 +212,8 @@ def reconstruct(detections: list[ImageDetections], camera: CameraModel, layout: 
             ref = refine_through_cell(np.where(ok[:, None], X, 0.0), img[keep], pid[keep], uv[keep],
                                       camera, poses, cell, ns, min_rays=options.min_rays,
                                       fit_cell=prior is not None, cell_prior=prior,
-                                      z_ref_mm=cell_report.get("z_ref_mm"))
+                                      z_ref_mm=cell_report.get("z_ref_mm"),
+                                      obs_sigma_px=None if obs_sigma is None else obs_sigma[keep])
             if round_ == 1:
                 break
             # reject sightings far off their point's reprojection (partly hidden or grazing
@@ -186,7 +224,13 @@ def reconstruct(detections: list[ImageDetections], camera: CameraModel, layout: 
             idx = np.flatnonzero(keep)
             keep[idx[bad]] = False
             X = ref.points
-            if not bad.any():
+            if options.weight_by_obliquity:
+                r_all = np.full((len(uv), 2), np.nan)
+                r_all[idx[~bad]] = ref.residuals_px[~bad]
+                cls = np.array([keys[p].startswith("corner:") for p in pid], int)
+                obs_sigma = sighting_sigma(r_all, _cos_incidence(X[pid], d_w, cell), cls,
+                                           ref.report["n_sightings_used"], ref.report["n_resolved"])
+            elif not bad.any():
                 break
         n_rejected = int(np.flatnonzero(~keep).size)
         if options.refine_cell:
@@ -207,13 +251,24 @@ def reconstruct(detections: list[ImageDetections], camera: CameraModel, layout: 
     key_index = {key: k for k, key in enumerate(keys)}
     sig = {k: sigma[key_index[k]] for k in points}
     centres, centre_sig = marker_centres_from_corners(points, sig)
+    sigma_check = _marker_sigma_check(centres, centre_sig, layout)
+    if np.isfinite(sigma_check.factor) and sigma_check.factor > 1.0:
+        # errors consistent across views, which the triangulation's residuals cannot show:
+        # scale every marker corner in water (and the centres) by what the rigid rings show
+        f = sigma_check.factor
+        sig = {k: (v * f if k.startswith("marker:") else v) for k, v in sig.items()}
+        centre_sig = {k: v * f for k, v in centre_sig.items()}
     points.update(centres)
     sig.update(centre_sig)
+    if np.isfinite(sigma_check.factor):
+        say(f"marker σ check on the rigid rings: scatter {1000 * sigma_check.observed_mm:.1f} µm "
+            f"vs {1000 * sigma_check.predicted_mm:.1f} µm predicted (factor {sigma_check.factor:.2f}"
+            f"{', applied' if sigma_check.factor > 1 else ''})")
     say(f"targets: {len(points) - len(centres)} corners resolved ({len(centres)} whole markers), "
         f"{len(unresolved)} unresolved")
 
     t = time.perf_counter()
-    model, surf = fit_surface(points, layout, rig.specimen, use_membrane_markers=False)
+    model, surf = fit_surface(points, layout, rig.specimen, use_membrane_markers=False, sigma=sig)
     timings["surface"] = time.perf_counter() - t
     warnings += list(surf.warnings)
     # the pedestal and cap are rigid parts of known size: a refractive index or wall thickness
@@ -222,15 +277,18 @@ def reconstruct(detections: list[ImageDetections], camera: CameraModel, layout: 
         else rig.specimen.diameter_mm / 2 + rig.specimen.membrane_mm
     for name, face in (("pedestal", model.bottom), ("cap", model.top)):
         if face.measured and abs(face.ring_radius_mm - nominal_r) > options.ring_radius_tol_mm:
+            dr = face.ring_radius_mm - nominal_r
             warnings.append(
                 f"ring_radius: the {name} ring measures {face.ring_radius_mm:.3f} mm in radius "
-                f"against {nominal_r:.3f} mm nominal: check n_water, n_acrylic and wall_mm in the "
-                "rig file, and the specimen's nominal size (the volume is not trustworthy)")
+                f"against {nominal_r:.3f} mm nominal ({1000 * dr:+.0f} µm: a scale error of this "
+                f"size is ≈ {200 * dr / nominal_r:+.2f} % of the volume): check n_water, n_acrylic "
+                "and wall_mm in the rig file, and the platens' measured diameter (the volume is "
+                "not trustworthy)")
             say("WARNING: " + warnings[-1])
 
-    # volume uncertainty: re-fit with the corner points drawn from their uncertainties
+    # volume uncertainty: the points' (linear propagation in fit_surface, or Monte Carlo refits)
     t = time.perf_counter()
-    vol_sigma = float("nan")
+    vol_sigma_points = surf.volume_points_sigma_mm3
     if options.volume_samples > 1:
         rng = np.random.default_rng(options.seed)
         measured = {k: p for k, p in points.items() if k not in centres}
@@ -239,15 +297,22 @@ def reconstruct(detections: list[ImageDetections], camera: CameraModel, layout: 
             drawn = {k: p + (rng.normal(0.0, 1.0, 3) * sig[k] if np.isfinite(sig[k]).all() else 0.0)
                      for k, p in measured.items()}
             drawn.update(marker_centres_from_corners(drawn, {k: sig[k] for k in drawn})[0])
-            vols.append(fit_surface(drawn, layout, rig.specimen,
-                                    use_membrane_markers=False)[1].soil_volume_mm3)
-        vol_sigma = float(np.std(vols, ddof=1))
+            vols.append(fit_surface(drawn, layout, rig.specimen, use_membrane_markers=False,
+                                    jackknife_folds=0)[1].soil_volume_mm3)
+        vol_sigma_points = float(np.std(vols, ddof=1))
+    # the surface model's sampling error (which points were measured) adds to the points' own
+    vol_sigma_model = surf.volume_jackknife_sigma_mm3
+    vol_sigma = float(np.sqrt(np.nansum([vol_sigma_points ** 2, vol_sigma_model ** 2]))) \
+        if np.isfinite([vol_sigma_points, vol_sigma_model]).any() else float("nan")
     timings["volume_sigma"] = time.perf_counter() - t
-    say(f"soil volume {surf.soil_volume_mm3:.1f} ± {vol_sigma:.1f} mm³")
+    say(f"soil volume {surf.soil_volume_mm3:.1f} ± {vol_sigma:.1f} mm³ (points {vol_sigma_points:.1f}, "
+        f"surface sampling {vol_sigma_model:.1f})")
     return Reconstruction(
         bundle=bundle, cell=cell, cell_report=cell_report, points=points,
         sigma=sig,
         n_rays={k: int(n_rays[key_index[k]]) for k in keys},
         point_rms_px={k: float(rms[key_index[k]]) for k in points if k in key_index},
         unresolved=unresolved, surface_model=model, surface=surf, volume_sigma_mm3=vol_sigma,
+        volume_sigma_points_mm3=vol_sigma_points, volume_sigma_model_mm3=vol_sigma_model,
+        marker_sigma_check=sigma_check,
         timings_s=timings, warnings=warnings)

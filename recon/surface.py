@@ -345,6 +345,12 @@ class SurfaceResult:
     residuals_mm: dict[str, float]   # signed normal distance from the fitted surface (membrane),
                                      # from the fitted circle (pedestal, cap)
     warnings: tuple[str, ...]
+    # grouped-jackknife standard error of the volume over the membrane points (mm³): how much the
+    # volume depends on which points happen to be measured, i.e. the surface model's sampling
+    # error (a band or bulge the rows do not resolve); NaN when not computed
+    volume_jackknife_sigma_mm3: float = float("nan")
+    volume_points_sigma_mm3: float = float("nan")   # from the points' σ (``sigma``), linearised
+    fourier_order: int = 0
 
 
 # ---- fitting ---------------------------------------------------------------------------------
@@ -403,6 +409,7 @@ def fit_surface(points: dict[str, np.ndarray], layout: TargetLayout, specimen: S
                 outlier_mm: float = 0.25, s_intervals: int | None = None,
                 membrane_anchored: bool = True, spare_rows: int = 1,
                 shear_band: tuple[np.ndarray, np.ndarray, float] | None = None,
+                jackknife_folds: int = 10, sigma: dict[str, np.ndarray] | None = None,
                 ) -> tuple[SurfaceModel, SurfaceResult]:
     """Fit the membrane surface to 3D target points (global mm) and integrate the soil volume.
 
@@ -419,6 +426,15 @@ def fit_surface(points: dict[str, np.ndarray], layout: TargetLayout, specimen: S
     ``shear_band``: (point, unit normal, half width), global mm, of a known shear band (e.g. from
     the local strains): adds a smooth step of the soil's horizontal slip across it to the
     surface, which the targets' row spacing cannot resolve on its own (see the module notes).
+    ``fourier_order``: default a quarter of the membrane's columns (≥ 4 points per shortest
+    wavelength round the specimen). Half the columns (all the row can carry) made the fit nearly
+    square per row: on the sheared sand 15 unresolved corners of 299 moved the volume by 0.027 %.
+    ``jackknife_folds``: the membrane points are split into this many folds; the surface is
+    refitted without each (a downdate of the normal equations, the other choices held) and the
+    spread of those volumes gives ``volume_jackknife_sigma_mm3`` (0 or 1: not computed).
+    ``sigma``: standard uncertainties (mm per global axis) of the points, keyed like ``points``:
+    propagated linearly to ``volume_points_sigma_mm3`` (membrane points through the fit, ring
+    points through their end face's height), treating the points as independent.
     """
     warnings: list[str] = []
     targets = membrane_targets(layout)
@@ -486,10 +502,10 @@ def fit_surface(points: dict[str, np.ndarray], layout: TargetLayout, specimen: S
     inner = np.interp(np.linspace(0, len(rows_s) - 1, n_int + 1)[1:-1], np.arange(len(rows_s)), row_s)
     knots = np.concatenate([[s_lo] * 4, inner, [s_hi] * 4])
     if fourier_order is None:
-        # columns of points (the sheet's seam has none): keep ≥ 2 spare for the residuals
+        # columns of points round the specimen (the sheet's seam has none)
         columns = (layout.membrane_aruco.columns if layout.membrane_style == "aruco"
                    else layout.membrane_charuco.squares_x - 1)
-        fourier_order = max(2, (columns - 3) // 2)
+        fourier_order = max(2, columns // 4)
     M = fourier_order
 
     # material map Z(θ, s), for ds/dZ; anchored: layout height 0 at the pedestal face and H0 at
@@ -601,14 +617,93 @@ def fit_surface(points: dict[str, np.ndarray], layout: TargetLayout, specimen: S
     resid.update(res_t)
 
     vol, z_sec, a_sec = soil_volume(model)
+    jk_sigma = float("nan")
+    if jackknife_folds > 1:
+        jk_sigma = _jackknife_volume_sigma(model, A, rho, keep, lhs, rhs, jackknife_folds)
+    pts_sigma = float("nan")
+    if sigma is not None:
+        pts_sigma = _points_volume_sigma(model, mem, A, keep, lhs, theta, points, sigma, layout)
     faceted = faceted_volume(points, layout, model)
     if fit_rms > 0.1:
         warnings.append(f"membrane points {fit_rms:.3f} mm RMS from the fitted surface "
                         "(expected ≲ 0.03 mm): check the triangulation and the layout")
     _coverage_warnings(model, theta[keep], s[keep], warnings)
     result = SurfaceResult(vol, faceted, a, d, model.s_bottom, model.s_top, z_sec, a_sec,
-                           fit_rms, resid, tuple(warnings))
+                           fit_rms, resid, tuple(warnings), jk_sigma, pts_sigma, M)
     return model, result
+
+
+def _volume_gradient(model: SurfaceModel, n_unknowns: int, nodes_per_interval: int = 8) -> np.ndarray:
+    """∂V/∂(fit unknowns) (n_unknowns,), V = ∫∫ r_in²/2 dθ ds on soil_volume's quadrature, with
+    ∂r_in/∂r_out from the thickness quadratic at fixed membrane strain (the tilted ends' wedges,
+    a second-order term, left out). Unknowns: the radius coefficients, then the band's 2."""
+    n_theta = max(128, 8 * model.order + 8)
+    th = np.arange(n_theta) * (2 * np.pi / n_theta)
+    xg, wg = leggauss(nodes_per_interval)
+    edges = np.unique(np.clip(np.concatenate([[model.s_bottom], model.knots[3:-3], [model.s_top]]),
+                              model.s_bottom, model.s_top))
+    h = np.diff(edges)
+    sq = (edges[:-1, None] + 0.5 * h[:, None] * (xg + 1)).ravel()
+    ws = (0.5 * h[:, None] * wg).ravel()
+    T, S = (x.ravel() for x in np.meshgrid(th, sq))
+    W = np.repeat(ws, n_theta) * (2 * np.pi / n_theta)
+    r = model.outer_radius(T, S)
+    r_in = model.soil_radius(T, S)
+    dr_in = r_in / np.maximum(2 * r_in - r, 1e-9)      # d r_in / d r_out at fixed q
+    D = _design(T, S, model.knots, model.order)
+    if model.band is not None:
+        D = np.hstack([D, _band_columns(T, S, model.R0_mm + model.t0_mm, model.band)])
+    g = (W * r_in * dr_in) @ D
+    return g if len(g) == n_unknowns else np.pad(g, (0, n_unknowns - len(g)))
+
+
+def _volume_sensitivities(model: SurfaceModel, A, keep, lhs) -> np.ndarray:
+    """∂V/∂ρ_i (mm²) for every membrane point (0 where left out): V moves by this per mm of a
+    point's radius, through the least-squares solution sol = lhs⁻¹(Aᵀρ + …)."""
+    grad = _volume_gradient(model, lhs.shape[0])
+    return np.where(keep, A @ np.linalg.solve(lhs, grad), 0.0)
+
+
+def _points_volume_sigma(model: SurfaceModel, mem, A, keep, lhs, theta, points, sigma,
+                         layout: TargetLayout) -> float:
+    """σ of the volume from independent point errors: Σ (∂V/∂ρ_i σ_ρ,i)² over the membrane
+    points (σ_ρ their σ along the radial direction) plus, per end face, (face area · σ of the
+    face's height) with the height the mean of the ring's marker centres along the axis."""
+    g = _volume_sensitivities(model, A, keep, lhs)
+    er = np.cos(theta)[:, None] * model.e1 + np.sin(theta)[:, None] * model.e2
+    S = np.array([sigma.get(t.key, np.full(3, np.nan)) for t in mem], float)
+    s_rho = np.sqrt(((er * S) ** 2).sum(1))
+    var = float(np.sum(np.where(np.isfinite(s_rho), g * s_rho, 0.0) ** 2))
+    for ring, face in ((layout.pedestal, model.bottom), (layout.cap, model.top)):
+        keys = [f"marker:{i}" for i in ring.ids if f"marker:{i}" in points and f"marker:{i}" in sigma]
+        if not keys or not face.measured:
+            continue
+        s_ax = np.sqrt((((np.array([sigma[k] for k in keys]) * model.axis_dir) ** 2).sum(1)))
+        area = np.pi * (face.ring_radius_mm - model.t0_mm) ** 2
+        var += (area * float(np.sqrt(np.sum(s_ax ** 2))) / len(keys)) ** 2
+    return float(np.sqrt(var))
+
+
+def _jackknife_volume_sigma(model: SurfaceModel, A, rho, keep, lhs, rhs, folds: int) -> float:
+    """Grouped jackknife of the volume: √((K−1)/K Σ (V_k − V̄)²) over K refits, each without one
+    fold of the kept membrane points (folds drawn by a fixed-seed permutation, so the figure is
+    reproducible). Each refit downdates the final normal equations (end constraints, marker
+    corrections and material map those of the full fit) and its volume is linearised about the
+    full fit's (the refits move the surface by micrometres)."""
+    idx = np.flatnonzero(keep)
+    K = min(folds, len(idx))
+    if K < 2:
+        return float("nan")
+    order = np.random.default_rng(len(idx)).permutation(idx)
+    grad = _volume_gradient(model, lhs.shape[0])
+    sol = np.linalg.solve(lhs, rhs)
+    dv = []
+    for f in range(K):
+        rows = order[f::K]
+        Af = A[rows]
+        dv.append(grad @ (np.linalg.solve(lhs - Af.T @ Af, rhs - Af.T @ rho[rows]) - sol))
+    v = np.asarray(dv)
+    return float(np.sqrt((K - 1) / K * np.sum((v - v.mean()) ** 2)))
 
 
 def _inv(x):
@@ -633,8 +728,9 @@ def _coverage_warnings(model: SurfaceModel, theta, s, warnings: list) -> None:
 
 # ---- volume, sections, meshes ----------------------------------------------------------------
 def soil_volume(model: SurfaceModel, n_theta: int | None = None, nodes_per_interval: int = 8,
-                section_step_mm: float = 1.0):
-    """(volume mm³, section s mm, section area mm²) of the soil between the end planes."""
+                section_step_mm: float = 1.0, sections: bool = True):
+    """(volume mm³, section s mm, section area mm²) of the soil between the end planes
+    (sections None, None unless ``sections``)."""
     n_theta = n_theta or max(128, 8 * model.order + 8)
     th = np.arange(n_theta) * (2 * np.pi / n_theta)
     s_lo, s_hi = model.s_bottom, model.s_top
@@ -654,6 +750,8 @@ def soil_volume(model: SurfaceModel, n_theta: int | None = None, nodes_per_inter
         sc, g = model.end_plane_s(face, th, 0.0)
         r = model.soil_radius(th, sc)
         vol += sign * float(np.mean(g * r ** 3 / 3) * 2 * np.pi)
+    if not sections:
+        return vol, None, None
     n_sec = max(2, int(np.ceil((s_hi - s_lo) / section_step_mm)) + 1)
     z_sec = np.linspace(s_lo, s_hi, n_sec)
     return vol, z_sec, area(z_sec)

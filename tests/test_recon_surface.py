@@ -255,3 +255,63 @@ def test_rendered_set_truth_points_give_the_true_soil_volume(name, tol):
     layout = TargetLayout(membrane_style=truth["layout"]["membrane_style"])
     _, res = fit_surface(world_points(truth["targets"]), layout, SpecimenNominal())
     assert abs(res.soil_volume_mm3 / truth["soil_volume_mm3"] - 1) < tol
+
+
+# ---- the volume's uncertainty ----------------------------------------------------------------
+def _without(pts: dict, keys) -> dict:
+    return {k: v for k, v in pts.items() if k not in set(keys)}
+
+
+def test_missing_points_near_a_shear_band_do_not_swing_the_volume():
+    """15 of 299 corners missing around the band (as on the half-resolution rendered set) moved
+    the volume 0.027 % when the Fourier order was half the columns; a quarter holds it."""
+    from tests.fakes.truth import target_truth
+    w = sheared_world("charuco", 6.0)
+    spec = w.specimen_geometry()
+    V = spec.soil_volume()
+    pts = world_points(target_truth(w))
+    band = spec.to_global(spec.band_point[None])[0], spec.R @ spec.band_normal
+    corners = [k for k in pts if k.startswith("corner:")]
+    dist = np.array([abs((pts[k] - band[0]) @ band[1]) for k in corners])
+    near = [corners[i] for i in np.argsort(dist)[:15]]
+    _, full = fit_surface(pts, w.layout, SpecimenNominal())
+    _, gap = fit_surface(_without(pts, near), w.layout, SpecimenNominal())
+    print(f"\nFourier order {full.fourier_order}: all corners {100 * (full.soil_volume_mm3 / V - 1):+.4f} %, "
+          f"15 nearest the band missing {100 * (gap.soil_volume_mm3 / V - 1):+.4f} % "
+          f"(jackknife σ {100 * gap.volume_jackknife_sigma_mm3 / V:.4f} %)")
+    assert abs(gap.soil_volume_mm3 / V - 1) < 1e-4
+    # the order the old default used is the unstable one: this is what the test guards against
+    _, old = fit_surface(_without(pts, near), w.layout, SpecimenNominal(), fourier_order=10)
+    assert abs(old.soil_volume_mm3 - gap.soil_volume_mm3) > abs(gap.soil_volume_mm3 - V)
+
+
+def test_jackknife_sigma_sees_an_unresolved_band_and_not_a_smooth_barrel():
+    from tests.fakes.truth import target_truth
+    _, smooth = fit_surface(barrel_points(CHARUCO), CHARUCO, NO_MEMBRANE)
+    w = sheared_world("charuco", 6.0)
+    V = w.specimen_geometry().soil_volume()
+    _, sheared = fit_surface(world_points(target_truth(w)), w.layout, SpecimenNominal())
+    jk_smooth = smooth.volume_jackknife_sigma_mm3 / barrel_volume()
+    jk_sheared = sheared.volume_jackknife_sigma_mm3 / V
+    err = abs(sheared.soil_volume_mm3 / V - 1)
+    print(f"\njackknife σ: smooth barrel {100 * jk_smooth:.5f} %, sheared sand {100 * jk_sheared:.4f} % "
+          f"(its error from exact points {100 * err:.4f} %)")
+    assert jk_smooth < 1e-5
+    assert jk_sheared > 10 * jk_smooth
+    assert 0.5 < jk_sheared / err < 4      # of the size of the error the band leaves
+
+
+def test_propagated_point_sigma_matches_monte_carlo_refits():
+    rng = np.random.default_rng(11)
+    exact = barrel_points(CHARUCO)
+    sig = {k: np.full(3, 0.004) for k in exact}
+    _, res = fit_surface(exact, CHARUCO, NO_MEMBRANE, sigma=sig, jackknife_folds=0)
+    vols = []
+    for _ in range(40):
+        noisy = {k: p + rng.normal(0, 0.004, 3) for k, p in exact.items()}
+        vols.append(fit_surface(noisy, CHARUCO, NO_MEMBRANE, jackknife_folds=0)[1].soil_volume_mm3)
+    mc = float(np.std(vols, ddof=1))
+    print(f"\nvolume σ from σ = 4 µm points: propagated {res.volume_points_sigma_mm3:.2f} mm³, "
+          f"40 Monte Carlo refits {mc:.2f} mm³")
+    # 40 draws give σ to ±11 %
+    assert res.volume_points_sigma_mm3 == pytest.approx(mc, rel=0.3)

@@ -1,0 +1,107 @@
+"""A second, independent check of the water points' standard uncertainties.
+
+The triangulation's covariance comes from its own residuals (σ0 a posteriori × (JᵀJ)⁻¹ per
+point). A detection error that is consistent across a target's sightings — the same material
+point mislocated the same way in every view — moves the 3D point without leaving a residual, so
+σ0 cannot see it. On rendered sets (bench_recon, half resolution) membrane corners came out 2–3.6×
+their σ while poses and cell contributed nothing (true poses and the true cell changed no figure).
+
+What can see it is known geometry. The pedestal and cap rings are rigid circles: the scatter
+of their markers (centres of four triangulated corners) about the best plane circle, against
+what the points' σ predict, is the a-posteriori factor of marker-corner targets in water. The
+pipeline applies it to every marker corner in water (the rings' and an ArUco membrane's: the
+same detector through the same cell). On the rendered sets the factor came out 1.6–2.1 at half
+resolution and 2.6–5 at quarter, and the rings' corners' error/σ was 1.4–1.7 and 1.9–3.7: after
+scaling, 0.7–1.2; an ArUco membrane's marker corners went from 3.6 to 1.7 at half resolution.
+
+Not used, measured: the membrane's own smoothness (each point's radius against a local
+quadratic through its 12 neighbours) gave factors of 0.2–5.5 where the truth said 0.5–2.1 — the
+errors are correlated between neighbours and a shear band breaks the smoothness. A ChArUco
+sheet's X-corners (another detector) keep the triangulation's own σ.
+
+Lengths mm. Pure functions on arrays.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from recon.surface import fit_ring
+
+
+class ScaleCheck(NamedTuple):
+    factor: float        # observed / predicted scatter (1 = the σ are right); NaN if not checked
+    n: int               # points in the check
+    observed_mm: float   # RMS of the observed scatter (per component)
+    predicted_mm: float  # RMS of what the σ predict for it
+
+
+def ring_circle_check(points: np.ndarray, sigma: np.ndarray, min_points: int = 8) -> ScaleCheck:
+    """The scatter of a rigid ring's marker centres (N × 3) about their best plane circle against
+    their σ (N × 3): factor² = Σ(radial² + out-of-plane²) / Σ(σ_radial² + σ_normal²) · 2N/(2N − 6)
+    (a plane circle has 6 parameters)."""
+    P = np.asarray(points, float)
+    S = np.asarray(sigma, float)
+    ok = np.all(np.isfinite(P), 1) & np.all(np.isfinite(S), 1)
+    P, S = P[ok], S[ok]
+    n = len(P)
+    if n < min_points:
+        return ScaleCheck(float("nan"), n, float("nan"), float("nan"))
+    centre, normal, radius, _ = fit_ring(P)
+    rel = P - centre
+    h = rel @ normal
+    radial = rel - np.outer(h, normal)
+    r = np.linalg.norm(radial, axis=1)
+    er = radial / r[:, None]
+    res2 = (r - radius) ** 2 + h ** 2
+    pred2 = ((er * S) ** 2).sum(1) + ((normal * S) ** 2).sum(1)
+    observed = float(np.sqrt(res2.sum() / (2 * n - 6)))     # per component
+    predicted = float(np.sqrt(pred2.sum() / (2 * n)))
+    return ScaleCheck(observed / predicted, n, observed, predicted)
+
+
+def pooled(checks: list[ScaleCheck]) -> ScaleCheck:
+    """One factor from several checks: their observed and predicted variances pooled by count."""
+    use = [c for c in checks if np.isfinite(c.factor)]
+    if not use:
+        return ScaleCheck(float("nan"), 0, float("nan"), float("nan"))
+    n = sum(c.n for c in use)
+    obs = float(np.sqrt(sum(c.n * c.observed_mm ** 2 for c in use) / n))
+    pred = float(np.sqrt(sum(c.n * c.predicted_mm ** 2 for c in use) / n))
+    return ScaleCheck(obs / pred, n, obs, pred)
+
+
+def sighting_sigma(residuals_px: np.ndarray, cos_incidence: np.ndarray, classes: np.ndarray,
+                   n_used: int, n_points: int, bins: int = 6, min_per_bin: int = 100) -> np.ndarray:
+    """Image noise (M, 2) px of every sighting, in u and v, from a first fit's residuals.
+
+    Detection is far noisier on a target seen obliquely (on the rendered sand, ChArUco corners:
+    0.01 px frontal, 0.04–0.06 px in v beyond 45°), so one σ0 for all over-weights the oblique
+    sightings and understates every point's σ. Per target class (e.g. chessboard corners, marker
+    corners) the residuals are binned by ``cos_incidence`` (|cos| of the angle between the ray in
+    water and the surface normal) into equal-count bins; each bin's RMS per axis, times
+    √(2m / (2m − 3p)) for the m sightings and p points the first fit used, is its σ; sightings
+    get σ interpolated linearly in cos between bin centres. Rows with NaN residuals get the σ of
+    their class and obliquity all the same (they may be used later)."""
+    r = np.asarray(residuals_px, float)
+    c = np.asarray(cos_incidence, float)
+    cls = np.asarray(classes)
+    out = np.full(r.shape, np.nan)
+    dof = np.sqrt(2 * n_used / max(2 * n_used - 3 * n_points, 1))
+    good = np.all(np.isfinite(r), 1) & np.isfinite(c)
+    all_rms = np.sqrt(np.nanmean(r[good] ** 2, axis=0)) * dof if good.any() else np.full(2, np.nan)
+    for k in np.unique(cls):
+        m = cls == k
+        g = m & good
+        nb = int(min(bins, g.sum() // min_per_bin))
+        if nb < 1:
+            out[m] = all_rms
+            continue
+        edges = np.quantile(c[g], np.linspace(0, 1, nb + 1))
+        which = np.clip(np.searchsorted(edges, c[g], side="right") - 1, 0, nb - 1)
+        centre = np.array([np.median(c[g][which == b]) for b in range(nb)])
+        rms = np.array([np.sqrt(np.mean(r[g][which == b] ** 2, axis=0)) for b in range(nb)]) * dof
+        cm = np.where(np.isfinite(c[m]), c[m], np.median(c[g]))
+        out[m] = np.column_stack([np.interp(cm, centre, rms[:, a]) for a in range(2)])
+    return out

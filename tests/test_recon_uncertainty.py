@@ -1,0 +1,58 @@
+"""recon.uncertainty: the rigid rings' check of the points' σ, and the per-sighting noise model."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from recon.uncertainty import pooled, ring_circle_check, sighting_sigma
+
+
+def ring(n=16, radius=36.0, tilt_rad=0.01):
+    """A circle of markers in a plane tilted about the y axis."""
+    th = 2 * np.pi * np.arange(n) / n
+    p = np.stack([radius * np.cos(th), radius * np.sin(th), np.zeros(n)], 1)
+    c, s = np.cos(tilt_rad), np.sin(tilt_rad)
+    return p @ np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]]).T + [0.5, -0.3, 100.0]
+
+
+@pytest.mark.parametrize("true_over_stated", [1.0, 2.0, 4.0])
+def test_ring_check_recovers_how_far_the_stated_sigma_is_off(true_over_stated):
+    rng = np.random.default_rng(5)
+    stated = np.full((16, 3), 0.002)
+    factors = []
+    for _ in range(200):
+        pts = ring() + rng.normal(0, 0.002 * true_over_stated, (16, 3))
+        factors.append(ring_circle_check(pts, stated).factor)
+    # one 16-marker ring: 26 degrees of freedom, so one check is good to ~±14 %
+    assert np.median(factors) == pytest.approx(true_over_stated, rel=0.06)
+    assert np.std(factors) / true_over_stated < 0.2
+
+
+def test_pooled_rings_and_too_few_markers():
+    a = ring_circle_check(ring() + np.random.default_rng(1).normal(0, 0.002, (16, 3)), np.full((16, 3), 0.001))
+    b = ring_circle_check(ring(), np.full((16, 3), 0.001))                 # a perfect ring: factor 0
+    assert b.factor == pytest.approx(0.0, abs=1e-6)
+    p = pooled([a, b])
+    assert b.factor < p.factor < a.factor and p.n == 32
+    assert np.isnan(ring_circle_check(ring(5), np.full((5, 3), 0.001)).factor)
+    assert np.isnan(pooled([]).factor)
+
+
+def test_sighting_sigma_follows_the_noise_with_obliquity():
+    """Noise that grows as the target turns away, per axis and per class, from the residuals."""
+    rng = np.random.default_rng(2)
+    m = 6000
+    cos_inc = rng.uniform(0.2, 1.0, m)
+    cls = rng.integers(0, 2, m)
+    true = np.column_stack([0.01 / cos_inc, 0.02 / cos_inc ** 2]) * np.where(cls == 1, 1.0, 3.0)[:, None]
+    # residuals of a fit with 3 unknowns per 12 sightings: variance down by 1 − 3/(2·12)·2
+    n_pts = m // 12
+    shrink = np.sqrt(1 - 3 * n_pts / (2 * m))
+    res = rng.normal(0, 1, (m, 2)) * true * shrink
+    res[::50] = np.nan                                   # rejected sightings still get a σ
+    est = sighting_sigma(res, cos_inc, cls, n_used=m, n_points=n_pts)
+    assert np.all(np.isfinite(est))
+    mid = (cos_inc > 0.35) & (cos_inc < 0.9)             # interpolation is linear between bins
+    ratio = est[mid] / true[mid]
+    assert np.median(ratio) == pytest.approx(1.0, abs=0.08)
+    assert np.percentile(np.abs(ratio - 1), 90) < 0.35
