@@ -501,10 +501,10 @@ def fit_surface(points: dict[str, np.ndarray], layout: TargetLayout, specimen: S
     n_int = s_intervals or max(2, len(rows_s) - 1 - spare_rows)
     inner = np.interp(np.linspace(0, len(rows_s) - 1, n_int + 1)[1:-1], np.arange(len(rows_s)), row_s)
     knots = np.concatenate([[s_lo] * 4, inner, [s_hi] * 4])
+    # columns of points round the specimen (the sheet's seam has none)
+    columns = (layout.membrane_aruco.columns if layout.membrane_style == "aruco"
+               else layout.membrane_charuco.squares_x - 1)
     if fourier_order is None:
-        # columns of points round the specimen (the sheet's seam has none)
-        columns = (layout.membrane_aruco.columns if layout.membrane_style == "aruco"
-                   else layout.membrane_charuco.squares_x - 1)
         fourier_order = max(2, columns // 4)
     M = fourier_order
 
@@ -627,7 +627,7 @@ def fit_surface(points: dict[str, np.ndarray], layout: TargetLayout, specimen: S
     if fit_rms > 0.1:
         warnings.append(f"membrane points {fit_rms:.3f} mm RMS from the fitted surface "
                         "(expected ≲ 0.03 mm): check the triangulation and the layout")
-    _coverage_warnings(model, theta[keep], s[keep], warnings)
+    _coverage_warnings(theta[keep], columns, warnings)
     result = SurfaceResult(vol, faceted, a, d, model.s_bottom, model.s_top, z_sec, a_sec,
                            fit_rms, resid, tuple(warnings), jk_sigma, pts_sigma, M)
     return model, result
@@ -715,11 +715,11 @@ def _replace(obj, **kw):
     return replace(obj, **kw)
 
 
-def _coverage_warnings(model: SurfaceModel, theta, s, warnings: list) -> None:
-    """Name azimuth gaps wider than ~3 column spacings (the seam's one-square gap is fine)."""
+def _coverage_warnings(theta, columns: int, warnings: list) -> None:
+    """Name azimuth gaps wider than 3 column spacings (the seam's one-square gap is fine)."""
     th = np.sort(np.mod(theta, 2 * np.pi))
     gaps = np.diff(np.concatenate([th, [th[0] + 2 * np.pi]]))
-    limit = 3 * 2 * np.pi / (2 * model.order + 2)
+    limit = 3 * 2 * np.pi / columns
     if gaps.max() > limit:
         i = int(np.argmax(gaps))
         warnings.append(f"no membrane points between azimuths {np.rad2deg(th[i]):.0f}° and "
