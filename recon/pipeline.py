@@ -22,7 +22,8 @@ from recon.rig import RigGeometry
 from recon.surface import SurfaceModel, SurfaceResult, fit_surface
 from recon.targets import TargetLayout
 from recon.triangulate import ray_distance_triangulate, refine_through_cell
-from recon.uncertainty import ScaleCheck, pooled, ring_circle_check, sighting_sigma
+from recon.uncertainty import (ScaleCheck, point_sigma_factor, pooled, ring_circle_check,
+                               sighting_sigma)
 
 
 class ReconstructionError(ValueError):
@@ -238,6 +239,9 @@ def reconstruct(detections: list[ImageDetections], camera: CameraModel, layout: 
         good = np.isfinite(ref.points).all(1)
         X = np.where(good[:, None], ref.points, np.nan)
         sigma, rms = ref.sigma, ref.rms_px
+        # a point whose own sightings disagree more than the pooled σ0 says gets its own factor
+        # (never below 1): few-ray points near a shear band were 7× their pooled σ
+        sigma = sigma * point_sigma_factor(rms, ref.n_obs, ref.report["sigma_px_used"])[:, None]
         timings["refine"] = time.perf_counter() - t
         say(f"refined through the cell; {n_rejected} sightings rejected as outliers")
     unresolved: dict[str, str] = {}

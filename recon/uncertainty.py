@@ -6,18 +6,26 @@ point mislocated the same way in every view — moves the 3D point without leavi
 σ0 cannot see it. On rendered sets (bench_recon, half resolution) membrane corners came out 2–3.6×
 their σ while poses and cell contributed nothing (true poses and the true cell changed no figure).
 
-What can see it is known geometry. The pedestal and cap rings are rigid circles: the scatter
-of their markers (centres of four triangulated corners) about the best plane circle, against
-what the points' σ predict, is the a-posteriori factor of marker-corner targets in water. The
-pipeline applies it to every marker corner in water (the rings' and an ArUco membrane's: the
-same detector through the same cell). On the rendered sets the factor came out 1.6–2.1 at half
-resolution and 2.6–5 at quarter, and the rings' corners' error/σ was 1.4–1.7 and 1.9–3.7: after
-scaling, 0.7–1.2; an ArUco membrane's marker corners went from 3.6 to 1.7 at half resolution.
+Three corrections, in the order the pipeline applies them:
+- ``point_sigma_factor``: a point whose own sightings disagree more than the pooled σ0 gets its
+  own factor (never below 1). On the half-resolution sheared sand the 16 ChArUco corners seen by
+  only 3–9 rays (near the shear band, where the pattern kinks and many views fail) were 24 µm
+  off at 7× their σ, while corners with ≥ 12 rays were 2 µm off at 1.1×.
+- ``ring_circle_check``: the pedestal and cap rings are rigid circles; the scatter of their
+  markers (centres of four triangulated corners) about the best plane circle, against what
+  their σ predict, is the a-posteriori factor of marker corners in water, applied to every
+  marker corner there (the rings' and an ArUco membrane's: the same detector through the same
+  cell). Factors 1.8–1.9 at half resolution, 2.2–4.3 at quarter.
+- ``sighting_sigma`` (optional, off by default): an image-noise model per sighting from the
+  residuals against the incidence angle. It improves the rings' accuracy (2.9 → 1.8 µm) but
+  the membrane's σ then shrink to a quarter of its errors, which stay as they were.
+Measured after the first two (tests/benchmarks/bench_recon.py, RMS(error/σ) of target
+corners; half / quarter resolution): ChArUco sheet 1.67 / 1.03 and 0.53 unsheared, ArUco
+membrane 1.71 / 0.78, rings 0.70–0.96; before them 2.09, 3.58 and 1.4–3.7.
 
 Not used, measured: the membrane's own smoothness (each point's radius against a local
 quadratic through its 12 neighbours) gave factors of 0.2–5.5 where the truth said 0.5–2.1 — the
-errors are correlated between neighbours and a shear band breaks the smoothness. A ChArUco
-sheet's X-corners (another detector) keep the triangulation's own σ.
+errors are correlated between neighbours and a shear band breaks the smoothness.
 
 Lengths mm. Pure functions on arrays.
 """
@@ -105,3 +113,19 @@ def sighting_sigma(residuals_px: np.ndarray, cos_incidence: np.ndarray, classes:
         cm = np.where(np.isfinite(c[m]), c[m], np.median(c[g]))
         out[m] = np.column_stack([np.interp(cm, centre, rms[:, a]) for a in range(2)])
     return out
+
+
+def point_sigma_factor(rms_px: np.ndarray, n_obs: np.ndarray, sigma0_px: float) -> np.ndarray:
+    """max(1, s_i / σ0) per point, s_i² = n_i·rms_i² / (2n_i − 3) its own residual variance per
+    image coordinate (``rms_px``: RMS of the 2D residual norms of its ``n_obs`` sightings) and
+    σ0 the pooled one. NaN rows (unresolved) give 1.
+
+    The pooled σ0 fits the well-seen majority; a target seen a few times only, where detection
+    is biased (a kinked pattern in a shear band, a grazing view), can disagree with itself more
+    than that, and its σ should say so."""
+    rms = np.asarray(rms_px, float)
+    n = np.asarray(n_obs, float)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        s = np.sqrt(rms * rms * n / (2 * n - 3))
+        f = np.where(np.isfinite(s) & (n >= 2) & (sigma0_px > 0), s / sigma0_px, 1.0)
+    return np.maximum(f, 1.0)

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from recon.uncertainty import pooled, ring_circle_check, sighting_sigma
+from recon.uncertainty import point_sigma_factor, pooled, ring_circle_check, sighting_sigma
 
 
 def ring(n=16, radius=36.0, tilt_rad=0.01):
@@ -56,3 +56,14 @@ def test_sighting_sigma_follows_the_noise_with_obliquity():
     ratio = est[mid] / true[mid]
     assert np.median(ratio) == pytest.approx(1.0, abs=0.08)
     assert np.percentile(np.abs(ratio - 1), 90) < 0.35
+
+
+def test_point_factor_only_raises_the_sigma_of_points_that_disagree_with_themselves():
+    rms = np.array([0.03, 0.03, 0.12, np.nan, 0.2])
+    n = np.array([12, 4, 6, 0, 1])
+    f = point_sigma_factor(rms, n, sigma0_px=0.03 / np.sqrt(2))
+    # 12 sightings at the pooled level: s = rms·√(n/(2n−3)) ≈ σ0 → 1 (never below)
+    assert f[0] == pytest.approx(np.sqrt(24 / 21), rel=1e-9)    # the dof correction only
+    assert f[1] > 1.0                                  # 4 sightings: fewer dof, s above σ0
+    assert f[2] == pytest.approx(0.12 * np.sqrt(6 / 9) / (0.03 / np.sqrt(2)), rel=1e-9)
+    assert f[3] == 1.0 and f[4] == 1.0                 # unresolved / one sighting: left alone
