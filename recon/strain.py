@@ -148,22 +148,37 @@ def material_coordinates(keys: list[str], layout: TargetLayout, radius_mm: float
     return out, float(circumference), float(radius)
 
 
-def periodic_triangulation(XZ: np.ndarray, circumference: float, max_edge_ratio: float = 3.0):
+def _simplex_edges(XZ: np.ndarray, circumference: float):
+    """The Delaunay of material points replicated one circumference either side, its simplices'
+    edge lengths (S, 3) and areas (S,)."""
+    rep = np.concatenate([XZ + [-circumference, 0.0], XZ, XZ + [circumference, 0.0]])
+    dl = Delaunay(rep)
+    v = rep[dl.simplices]
+    edges = np.linalg.norm(v[:, [1, 2, 0]] - v, axis=2)
+    e1, e2 = v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]
+    return dl, edges, 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+
+
+def target_pitch(XZ: np.ndarray, circumference: float) -> float:
+    """Median Delaunay edge (mm) of material points: the spacing of a set of targets."""
+    return float(np.median(_simplex_edges(XZ, circumference)[1]))
+
+
+def periodic_triangulation(XZ: np.ndarray, circumference: float, max_edge_ratio: float = 3.0,
+                           pitch_mm: float | None = None):
     """Delaunay triangles of material points (N, 2) on a ring of the given circumference.
 
     Returns (triangles (T, 3) indices, the replicated Delaunay, the replicated → original index
-    map, a per-simplex 'kept' mask). Triangles with an edge longer than ``max_edge_ratio`` × the
-    median edge (holes, hull slivers) are dropped."""
+    map, a per-simplex 'kept' mask). Triangles with an edge longer than ``max_edge_ratio`` ×
+    ``pitch_mm`` (holes, hull slivers) are dropped; the pitch defaults to the median edge, which
+    is the target spacing only when the points are one per target (see ``local_strains``)."""
     n = len(XZ)
-    rep = np.concatenate([XZ + [-circumference, 0.0], XZ, XZ + [circumference, 0.0]])
     index = np.tile(np.arange(n), 3)
-    dl = Delaunay(rep)
+    dl, edges, area = _simplex_edges(XZ, circumference)
     s = dl.simplices
-    v = rep[s]
-    edges = np.linalg.norm(v[:, [1, 2, 0]] - v, axis=2)
-    e1, e2 = v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]
-    area = 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
-    ok = (edges.max(axis=1) <= max_edge_ratio * np.median(edges)) & (area > 1e-9 * np.median(area) + 1e-12)
+    v = dl.points[s]
+    pitch = float(np.median(edges)) if pitch_mm is None else float(pitch_mm)
+    ok = (edges.max(axis=1) <= max_edge_ratio * pitch) & (area > 1e-9 * np.median(area) + 1e-12)
     cx = v[:, :, 0].mean(axis=1)
     main = ok & (cx >= 0.0) & (cx < circumference)
     return index[s[main]], dl, index, ok
@@ -285,7 +300,12 @@ def local_strains(ref_points: dict[str, np.ndarray], cur_points: dict[str, np.nd
     p_cur, d_cur = axis_of(_stack(cur_points, list(pre)))
     ref_cyl, cur_cyl = cylindrical(ref, p_ref, d_ref), cylindrical(cur, p_cur, d_cur)
 
-    tri, dl, index, ok = periodic_triangulation(XZ, circumference)
+    # Holes are judged against the spacing of the targets, not of the points: with an ArUco
+    # grid's marker corners the median edge is the marker's side, so a single marker lost where
+    # the shear band cuts through it left a hole, and a row of them blanked the band itself.
+    whole = np.array([k.count(":") == 1 for k in keys])
+    pitch = target_pitch(XZ[whole], circumference) if 6 <= whole.sum() < len(keys) else None
+    tri, dl, index, ok = periodic_triangulation(XZ, circumference, pitch_mm=pitch)
     if len(tri) == 0:
         raise ValueError("local_strains: no usable triangles between the membrane targets")
     per_tri = triangle_strains(ref_cyl, cur_cyl, tri)

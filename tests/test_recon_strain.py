@@ -194,3 +194,61 @@ def test_data_set_truths_d0_to_d6():
     eng = np.sqrt(1 + 2 * field.vertical) - 1
     expected = -(t6["specimen"]["axial_strain"] - t0["specimen"]["axial_strain"])
     assert np.nanmean(eng) == pytest.approx(expected, rel=0.1)
+
+
+# ---- ArUco grid: targets lost where the band cuts through them ---------------------------------
+def _aruco_truth(displacement_mm: float):
+    from tests.fakes.clock import SimClock
+    from tests.fakes.truth import target_truth
+    from tests.fakes.world import default_world
+
+    world = default_world(clock=SimClock(speed=None), layout="aruco")
+    world.set_pressure_target("cell", 100)
+    world.clock.advance(60)
+    world.set_platen_rate(1.0)
+    world.clock.advance(60 * displacement_mm)
+    points = {}
+    for k, v in target_truth(world).items():
+        if v["group"] == "membrane":                     # keyed as the reconstruction keys them
+            corners = np.array(v["corners"])
+            points[k] = corners.mean(axis=0)
+            points.update({f"{k}:{j}": c for j, c in enumerate(corners)})
+    return world, points
+
+
+def test_aruco_markers_lost_in_the_shear_band_are_bridged_not_blanked():
+    """Rendered and reconstructed at 8 mm, 17 of the 22 markers within 5 mm of the band plane
+    were not measured (the slip cuts them). The map must still span the band and keep the
+    specimen's shortening; a hole of several markers in a row each way stays blank."""
+    before_world, before = _aruco_truth(4.0)
+    world, after = _aruco_truth(8.0)
+    layout = world.layout
+    g = layout.membrane_aruco
+    spec = world.specimen_geometry()
+    r0 = spec.R0 + spec.t0
+    heights = g.ring_heights_mm()
+
+    def band_d(i):
+        ring, col = divmod(i - g.first_id, g.columns)
+        th = np.deg2rad(g.theta0_deg) + 2 * np.pi * col / g.columns
+        p = np.array([r0 * np.cos(th), r0 * np.sin(th), heights[ring] * spec.Hb / spec.H0])
+        return (p - spec.band_point) @ spec.band_normal
+
+    cut = {i for i in g.ids if abs(band_d(i)) < 5.0}
+    assert len(cut) > 15
+    measured = {k: p for k, p in after.items() if int(k.split(":")[1]) not in cut}
+    field = local_strains(before, measured, layout)
+    expected = spec.height / before_world.specimen_geometry().height - 1
+    d = band_distance(field.theta_deg, field.z_mm * spec.Hb / spec.H0, spec.band_normal, spec.band_point)
+    assert np.isfinite(field.vertical).all()                      # nothing blank, band included
+    assert np.nanmean(np.sqrt(1 + 2 * field.vertical) - 1) == pytest.approx(expected, rel=0.06)
+    near = np.abs(d) < 4.0
+    assert np.nanmax(np.abs(field.shear[near])) > 20 * np.nanmax(np.abs(field.shear[np.abs(d) > 40.0]))
+
+    # three rings × three columns lost: no target within two pitches of the middle one
+    block = {g.first_id + r * g.columns + c for r in (4, 5, 6) for c in (7, 8, 9)}
+    holed = {k: p for k, p in after.items() if int(k.split(":")[1]) not in block}
+    field = local_strains(before, holed, layout)
+    iz = np.argmin(np.abs(field.z_mm - heights[5]))
+    it = np.argmin(np.abs(field.theta_deg - (g.theta0_deg + 360.0 * 8 / g.columns)))
+    assert np.isnan(field.vertical[iz, it])
