@@ -146,9 +146,9 @@ def test_missing_control_targets_and_a_wrong_refractive_index_are_named(photo_se
 
 
 # ---- a wrong cell wall thickness in the rig file -----------------------------------------------
-# The simulated cell's wall is the rig file's 9.65 mm. ±1.65 mm is another stock tube entered by
-# mistake (5/16" ≈ 7.9 mm, 7/16" ≈ 11.1 mm); ±0.5 mm is within the wall tolerance of extruded
-# acrylic tube (about ±10 %) or a caliper reading taken on a worn tube end.
+# The simulated cell's wall is the rig file's 9.65 mm. 8.0 and 11.0 mm are the neighbouring stock
+# tubes entered by mistake (5/16" ≈ 7.9 mm, 7/16" ≈ 11.1 mm); ±0.5 mm is within the wall tolerance
+# of extruded acrylic tube (about ±10 %) or a caliper reading taken on a worn tube end.
 NOMINAL_WALL_MM = 9.65
 WRONG_WALLS_MM = (8.0, 9.15, 10.15, 11.0)
 
@@ -196,9 +196,9 @@ def test_the_rig_files_wall_gives_a_true_volume_and_no_wall_warning(wall_cases):
 
 
 @pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-    "product defect (reported): a wall 1.65 mm off moves the volume +0.25 % / −0.18 %, 0.5 mm off "
-    "+0.09 % / −0.06 %, while the pedestal and cap rings move ≤ 48 µm, far inside "
-    "ring_radius_tol_mm = 0.15 mm; no warning names wall_mm"))
+    "product defect (reported): wall_mm 8.0 / 11.0 instead of 9.65 moves the volume +0.25 % / "
+    "−0.18 %, 9.15 / 10.15 +0.09 % / −0.06 %, while the pedestal and cap rings move ≤ 48 µm, far "
+    "inside ring_radius_tol_mm = 0.15 mm; no warning names wall_mm"))
 def test_a_wrong_wall_thickness_never_gives_a_silently_wrong_volume(wall_cases):
     silent = {wall: f"{100 * err:+.3f} %" for wall, (err, _, warnings) in wall_cases.items()
               if wall != NOMINAL_WALL_MM and abs(err) > VOLUME_TOL and not _names_the_wall(warnings)}
