@@ -1,0 +1,83 @@
+"""The soil volume's standard uncertainty from a surface fit's normal equations.
+
+Two parts, both linearised about the fit: the points' own errors propagated through the
+least-squares solution (``points_volume_sigma``), and the surface model's sampling error, a
+grouped jackknife over the membrane points (``jackknife_volume_sigma``): how much the volume
+depends on which points happen to be measured (a band or bulge the rows do not resolve).
+The fit's unknowns are the radius coefficients, then the shear band's 2 (when modelled).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from recon.surface_basis import band_columns, design
+from recon.surface_model import SurfaceModel
+from recon.targets import TargetLayout
+from recon.volume import volume_quadrature
+
+
+def volume_gradient(model: SurfaceModel, n_unknowns: int, nodes_per_interval: int = 8) -> np.ndarray:
+    """∂V/∂(fit unknowns) (n_unknowns,), V = ∫∫ r_in²/2 dθ ds on soil_volume's quadrature, with
+    ∂r_in/∂r_out from the thickness quadratic at fixed membrane strain (the tilted ends' wedges,
+    a second-order term, left out). Unknowns: the radius coefficients, then the band's 2."""
+    th, sq, ws = volume_quadrature(model, None, nodes_per_interval)
+    n_theta = len(th)
+    T, S = (x.ravel() for x in np.meshgrid(th, sq))
+    W = np.repeat(ws, n_theta) * (2 * np.pi / n_theta)
+    r = model.outer_radius(T, S)
+    r_in = model.soil_radius(T, S)
+    dr_in = r_in / np.maximum(2 * r_in - r, 1e-9)      # d r_in / d r_out at fixed q
+    D = design(T, S, model.knots, model.order)
+    if model.band is not None:
+        D = np.hstack([D, band_columns(T, S, model.R0_mm + model.t0_mm, model.band)])
+    g = (W * r_in * dr_in) @ D
+    return g if len(g) == n_unknowns else np.pad(g, (0, n_unknowns - len(g)))
+
+
+def _volume_sensitivities(model: SurfaceModel, A, keep, lhs) -> np.ndarray:
+    """∂V/∂ρ_i (mm²) for every membrane point (0 where left out): V moves by this per mm of a
+    point's radius, through the least-squares solution sol = lhs⁻¹(Aᵀρ + …)."""
+    grad = volume_gradient(model, lhs.shape[0])
+    return np.where(keep, A @ np.linalg.solve(lhs, grad), 0.0)
+
+
+def points_volume_sigma(model: SurfaceModel, mem, A, keep, lhs, theta, points, sigma,
+                        layout: TargetLayout) -> float:
+    """σ of the volume from independent point errors: Σ (∂V/∂ρ_i σ_ρ,i)² over the membrane
+    points (σ_ρ their σ along the radial direction) plus, per end face, (face area · σ of the
+    face's height) with the height the mean of the ring's marker centres along the axis."""
+    g = _volume_sensitivities(model, A, keep, lhs)
+    er = np.cos(theta)[:, None] * model.e1 + np.sin(theta)[:, None] * model.e2
+    S = np.array([sigma.get(t.key, np.full(3, np.nan)) for t in mem], float)
+    s_rho = np.sqrt(((er * S) ** 2).sum(1))
+    var = float(np.sum(np.where(np.isfinite(s_rho), g * s_rho, 0.0) ** 2))
+    for ring, face in ((layout.pedestal, model.bottom), (layout.cap, model.top)):
+        keys = [f"marker:{i}" for i in ring.ids if f"marker:{i}" in points and f"marker:{i}" in sigma]
+        if not keys or not face.measured:
+            continue
+        s_ax = np.sqrt((((np.array([sigma[k] for k in keys]) * model.axis_dir) ** 2).sum(1)))
+        area = np.pi * (face.ring_radius_mm - model.t0_mm) ** 2
+        var += (area * float(np.sqrt(np.sum(s_ax ** 2))) / len(keys)) ** 2
+    return float(np.sqrt(var))
+
+
+def jackknife_volume_sigma(model: SurfaceModel, A, rho, keep, lhs, rhs, folds: int) -> float:
+    """Grouped jackknife of the volume: √((K−1)/K Σ (V_k − V̄)²) over K refits, each without one
+    fold of the kept membrane points (folds drawn by a fixed-seed permutation, so the figure is
+    reproducible). Each refit downdates the final normal equations (end constraints, marker
+    corrections and material map those of the full fit) and its volume is linearised about the
+    full fit's (the refits move the surface by micrometres)."""
+    idx = np.flatnonzero(keep)
+    K = min(folds, len(idx))
+    if K < 2:
+        return float("nan")
+    order = np.random.default_rng(len(idx)).permutation(idx)
+    grad = volume_gradient(model, lhs.shape[0])
+    sol = np.linalg.solve(lhs, rhs)
+    dv = []
+    for f in range(K):
+        rows = order[f::K]
+        Af = A[rows]
+        dv.append(grad @ (np.linalg.solve(lhs - Af.T @ Af, rhs - Af.T @ rho[rows]) - sol))
+    v = np.asarray(dv)
+    return float(np.sqrt((K - 1) / K * np.sum((v - v.mean()) ** 2)))
