@@ -62,6 +62,7 @@ def result_json(rec, reads, camera, elapsed: dict) -> dict:
         "specimen": {"axis_point": s.axis_point, "axis_dir": s.axis_dir,
                      "z_bottom_mm": s.z_bottom_mm, "z_top_mm": s.z_top_mm},
         "diagnostics": {"bundle_rms_px": b.rms_px, "excluded_refracted": b.excluded_refracted,
+                        "wall_check": None if rec.wall_check is None else rec.wall_check._asdict(),
                         "marker_sigma_check": {
                             "factor": rec.marker_sigma_check.factor, "n": rec.marker_sigma_check.n,
                             "observed_mm": rec.marker_sigma_check.observed_mm,

@@ -21,7 +21,8 @@ from recon.refraction import RefractiveIndices, pixel_rays, trace_into_water
 from recon.rig import RigGeometry
 from recon.surface import SurfaceModel, SurfaceResult, fit_surface
 from recon.targets import TargetLayout
-from recon.triangulate import ray_distance_triangulate, refine_through_cell
+from recon.triangulate import (WallCheck, ray_distance_triangulate, refine_through_cell,
+                               wall_thickness_check)
 from recon.uncertainty import (ScaleCheck, point_sigma_factor, pooled, ring_circle_check,
                                sighting_sigma)
 
@@ -42,6 +43,10 @@ class ReconOptions:
     # µm off on every rendered set, quarter resolution included); a wall 1.65 mm too thin or thick
     # moves them ≈ 35 µm and the volume ≈ 0.2 %. Set it to how well the platens' diameter is known
     ring_radius_tol_mm: float = 0.02
+    # the wall the water sightings fit best vs the rig file's, before a warning (mm; or 5σ if
+    # more). The estimate came within 0.05 mm of the true wall at half resolution and 0.18 mm at
+    # quarter from any rig-file wall between 8 and 11 mm; the volume moves ≈ 0.13 % per mm
+    wall_tol_mm: float = 0.3
     # weight sightings by an image-noise model fitted to the residuals against the incidence
     # angle (uncertainty.sighting_sigma). Measured on the half-resolution sand sets: ring
     # corners 2.9 → 1.8 µm RMS, membrane corners and volumes unchanged, but the membrane's σ
@@ -68,6 +73,7 @@ class Reconstruction:
     volume_sigma_points_mm3: float           # from the points' uncertainties (Monte Carlo refits)
     volume_sigma_model_mm3: float            # the surface's sampling error (grouped jackknife)
     marker_sigma_check: ScaleCheck           # rings' scatter / σ; > 1 scaled the marker corners' σ
+    wall_check: WallCheck | None             # the wall thickness the water sightings prefer
     timings_s: dict[str, float]
     warnings: list[str] = field(default_factory=list)
 
@@ -200,6 +206,7 @@ def reconstruct(detections: list[ImageDetections], camera: CameraModel, layout: 
     X = tri.points
     sigma = np.full_like(X, np.nan)
     rms = np.full(len(keys), np.nan)
+    wall = None
     if options.refine:
         t = time.perf_counter()
         poses = [p if p is not None else Pose(np.eye(3), np.zeros(3)) for p in bundle.poses]
@@ -239,6 +246,15 @@ def reconstruct(detections: list[ImageDetections], camera: CameraModel, layout: 
         good = np.isfinite(ref.points).all(1)
         X = np.where(good[:, None], ref.points, np.nan)
         sigma, rms = ref.sigma, ref.rms_px
+        wall = wall_thickness_check(ref.points, img[keep], pid[keep], uv[keep], camera, poses, cell,
+                                    ns, ref.report["sigma_px_used"])
+        if abs(wall.wall_mm - wall.nominal_mm) > max(options.wall_tol_mm, 5 * wall.sigma_mm):
+            warnings.append(
+                f"wall_thickness: the water sightings fit a cell wall of {wall.wall_mm:.2f} ± "
+                f"{wall.sigma_mm:.2f} mm best, the rig file says wall_mm = {wall.nominal_mm:.2f} mm "
+                f"(≈ {0.13 * abs(wall.wall_mm - wall.nominal_mm):.2f} % of the volume): check [cell] "
+                "wall_mm (the volume is not trustworthy)")
+            say("WARNING: " + warnings[-1])
         # a point whose own sightings disagree more than the pooled σ0 says gets its own factor
         # (never below 1): few-ray points near a shear band were 7× their pooled σ
         sigma = sigma * point_sigma_factor(rms, ref.n_obs, ref.report["sigma_px_used"])[:, None]
@@ -318,5 +334,5 @@ def reconstruct(detections: list[ImageDetections], camera: CameraModel, layout: 
         point_rms_px={k: float(rms[key_index[k]]) for k in points if k in key_index},
         unresolved=unresolved, surface_model=model, surface=surf, volume_sigma_mm3=vol_sigma,
         volume_sigma_points_mm3=vol_sigma_points, volume_sigma_model_mm3=vol_sigma_model,
-        marker_sigma_check=sigma_check,
+        marker_sigma_check=sigma_check, wall_check=wall,
         timings_s=timings, warnings=warnings)

@@ -309,3 +309,49 @@ def _cell_jacobian(Xo, camera, Rs, Cs, cell, ns, dirs, z_ref, h, r, uv):
         pix, _ = _pixels_of_directions(camera, Rs, d)
         Jc[:, :, k] = np.where(ok[:, None], (pix - uv - r) / h[k], 0.0)
     return Jc
+
+
+class WallCheck(NamedTuple):
+    wall_mm: float          # the wall thickness the water sightings fit best (one Gauss–Newton step)
+    sigma_mm: float         # its standard uncertainty from the residuals
+    nominal_mm: float       # the rig file's
+    n_sightings: int
+
+
+def wall_thickness_check(points: np.ndarray, image_index: np.ndarray, point_index: np.ndarray,
+                         uv: np.ndarray, camera: CameraModel, poses: Sequence[Pose],
+                         cell: CellQuadric, ns, sigma_px: float, h_mm: float = 0.05) -> WallCheck:
+    """Which wall thickness do the water sightings prefer? One Gauss–Newton step in the wall
+    (mm), the points eliminated (Schur complement), from the refined solution.
+
+    A wall entered wrong in the rig file leaves every ray slightly misplaced: the rays of a target
+    still nearly meet (median residual 0.054 → 0.061 px for a wall 1.65 mm thin), but summed over
+    all targets the residuals are least near the true wall. ``points`` (P, 3) the refined points,
+    sightings as for ``refine_through_cell``; ``sigma_px`` the image noise for the uncertainty."""
+    from dataclasses import replace
+    X = np.asarray(points, float)
+    img = np.asarray(image_index, int)
+    pidx = np.asarray(point_index, int)
+    uv = np.asarray(uv, float)
+    Rs = np.stack([np.asarray(p.R, float) for p in poses])[img]
+    Cs = np.stack([np.asarray(p.centre, float) for p in poses])[img]
+    r, J, valid, dirs = _linearise(X[pidx], uv, camera, Rs, Cs, cell, ns, None)
+    r_h, _, valid_h, _ = _linearise(X[pidx], uv, camera, Rs, Cs,
+                                    replace(cell, wall_mm=cell.wall_mm + h_mm), ns, dirs)
+    use = valid & valid_h & np.all(np.isfinite(uv), 1)
+    Jw = np.where(use[:, None], (r_h - r) / h_mm, 0.0)              # (M, 2) px/mm
+    r0 = np.where(use[:, None], r, 0.0)
+    J0 = np.where(use[:, None, None], J, 0.0)
+    P = len(X)
+    Hpp, gp, n = _accumulate(J0, r0, use.astype(float), pidx, P)
+    ok = (n >= 3) & np.all(np.isfinite(X), 1)
+    Hpw = np.zeros((P, 3))
+    np.add.at(Hpw, pidx, np.einsum("mki,mk->mi", J0, Jw))
+    Hpw[~ok] = 0.0
+    gp[~ok] = 0.0
+    Hinv = np.linalg.inv(np.where(ok[:, None, None], Hpp, _I3))
+    S = float(np.sum(Jw * Jw) - np.einsum("pi,pij,pj->", Hpw, Hinv, Hpw))
+    g = float(np.sum(Jw * r0) - np.einsum("pi,pij,pj->", Hpw, Hinv, gp))
+    if not S > 0:
+        return WallCheck(float("nan"), float("nan"), cell.wall_mm, int(use.sum()))
+    return WallCheck(cell.wall_mm - g / S, float(sigma_px) / np.sqrt(S), cell.wall_mm, int(use.sum()))

@@ -179,7 +179,8 @@ def wall_cases(photo_set, tmp_path_factory):
         err = rec.surface.soil_volume_mm3 / truth["soil_volume_mm3"] - 1
         water_rms = np.nanmedian(list(rec.point_rms_px.values()))
         cases[wall] = (err, dr, list(rec.warnings))
-        print(f"wall_mm {wall:5.2f}: volume {100 * err:+.4f} %, ring radius − nominal "
+        print(f"wall_mm {wall:5.2f}: fits best {rec.wall_check.wall_mm:.3f} ± {rec.wall_check.sigma_mm:.3f} mm; "
+              f"volume {100 * err:+.4f} %, ring radius − nominal "
               f"pedestal {1000 * dr[0]:+5.1f} µm cap {1000 * dr[1]:+5.1f} µm, water points' median "
               f"RMS {water_rms:.4f} px, warnings {[w.split(':')[0] for w in rec.warnings]}")
     return cases
@@ -195,14 +196,16 @@ def test_the_rig_files_wall_gives_a_true_volume_and_no_wall_warning(wall_cases):
     assert not _names_the_wall(warnings)
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-    "product defect (reported): wall_mm 8.0 / 11.0 instead of 9.65 moves the volume +0.25 % / "
-    "−0.18 %, 9.15 / 10.15 +0.09 % / −0.06 %, while the pedestal and cap rings move ≤ 48 µm, far "
-    "inside ring_radius_tol_mm = 0.15 mm; no warning names wall_mm"))
 def test_a_wrong_wall_thickness_never_gives_a_silently_wrong_volume(wall_cases):
+    """wall_mm 8.0 / 11.0 instead of 9.65 moves the volume +0.25 % / −0.18 %, 9.15 / 10.15
+    +0.09 % / −0.06 %, while the pedestal and cap rings move ≤ 48 µm: the rings alone cannot
+    tell (a platen diameter is not known that well); the water sightings' preferred wall can."""
     silent = {wall: f"{100 * err:+.3f} %" for wall, (err, _, warnings) in wall_cases.items()
               if wall != NOMINAL_WALL_MM and abs(err) > VOLUME_TOL and not _names_the_wall(warnings)}
     assert not silent, f"volume beyond {100 * VOLUME_TOL} % with no warning naming wall_mm: {silent}"
+    for wall, (_, _, warnings) in wall_cases.items():
+        if wall != NOMINAL_WALL_MM and abs(wall - NOMINAL_WALL_MM) > 0.4:
+            assert any(w.startswith("wall_thickness") for w in warnings), (wall, warnings)
 
 
 # ---- local strains from reconstructed points ----------------------------------------------------

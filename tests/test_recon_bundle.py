@@ -205,11 +205,6 @@ def test_uncertainties_agree_with_the_observed_errors(synthetic_run):
     assert 0.5 < np.sqrt((dc ** 2).mean() / (sc ** 2).mean()) < 2.0
 
 
-def test_speed_of_the_whole_step(synthetic_run):
-    res, seconds, *_ = synthetic_run
-    assert seconds < 2.0   # target ≤ 0.5 s on an idle machine; generous for a busy CI box
-
-
 def test_a_given_cell_surface_replaces_the_nominal_test():
     world, cam, poses, targets, cell = _world_truth()
     sub = list(range(0, 48, 4))

@@ -244,6 +244,26 @@ def test_per_sighting_noise_weights_the_refinement():
     assert np.nanmax(np.abs(weighted.residuals_px)) > 0.2
 
 
+@pytest.mark.parametrize("rig_wall", [8.0, 9.15, 9.65, 11.0])
+def test_the_sightings_tell_which_wall_thickness_they_went_through(rig_wall):
+    """Sightings made through a 9.65 mm wall, refined with the rig file's wall: one Gauss–Newton
+    step in the wall (points eliminated) lands on the true wall from either side."""
+    from dataclasses import replace
+    from recon.triangulate import wall_thickness_check
+    cell, cam, poses, P, I, J, uv0 = _scene(seed=12, n_points=300)
+    uv = uv0 + np.random.default_rng(13).normal(0, 0.03, uv0.shape)
+    rig_cell = replace(cell, wall_mm=rig_wall)
+    O, D = _rays(cam, poses, I, uv)
+    q, w, ok = trace_into_water(O, D, rig_cell, *NS)
+    rt = ray_distance_triangulate(q, w, J, len(P))
+    ref = refine_through_cell(rt.points, I, J, uv, cam, poses, rig_cell, NS)
+    wc = wall_thickness_check(ref.points, I, J, uv, cam, poses, rig_cell, NS, ref.report["sigma_px_used"])
+    print(f"\nrig wall {rig_wall}: fits {wc.wall_mm:.3f} ± {wc.sigma_mm:.3f} mm (true {cell.wall_mm})")
+    assert wc.nominal_mm == rig_wall
+    assert abs(wc.wall_mm - cell.wall_mm) < max(0.05, 4 * wc.sigma_mm) + 0.03 * abs(rig_wall - cell.wall_mm)
+    assert 0 < wc.sigma_mm < 0.05
+
+
 def test_refinement_with_the_cell_recovers_a_wrong_cell_radius():
     cell, cam, poses, P, I, J, uv0 = _scene(n_points=300)
     uv = uv0 + np.random.default_rng(9).normal(0, 0.05, uv0.shape)
@@ -270,7 +290,8 @@ def test_refinement_with_the_cell_recovers_a_wrong_cell_radius():
     assert abs(dr) < 0.03
 
 
-def test_timing_for_2000_points_by_8_rays():
+def test_refinement_of_2000_points_by_8_rays_converges():
+    """The production size (speed is measured by tests/benchmarks/bench_recon.py, not here)."""
     cell = _cell()
     cam = _camera()
     poses = _ring_cameras(24, [650.0, 720.0], [30.0, 110.0])
@@ -297,8 +318,7 @@ def test_timing_for_2000_points_by_8_rays():
     print(f"\n{len(P)} points, {len(I)} sightings ({len(I) / len(P):.1f} per point): trace + "
           f"ray distance {t1 - t0:.3f} s, refinement {t2 - t1:.3f} s "
           f"({ref.report['iterations']} iterations)")
-    assert np.isfinite(ref.points).all()
-    assert t2 - t0 < 10.0  # generous: a busy 2-core machine
+    assert np.isfinite(ref.points).all() and ref.report["converged"]
 
 
 # ----------------------------------------------------------------------------------------------
