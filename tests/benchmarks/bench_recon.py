@@ -109,6 +109,9 @@ def evaluate(set_dir: Path, options=None, layout=None, rig=None, camera=None) ->
            "faceted_err_pct": 100 * (rec.surface.faceted_volume_mm3 / V - 1),
            "unresolved": len(rec.unresolved), "warnings": list(rec.warnings),
            "bundle_rms_px": rec.bundle.rms_px,
+           # outer wall radius at the true cell's mid-height: the fitted quadric vs the truth
+           "cell_radius_err_mm": float(rec.cell.radius_profile(np.array([truth["cell"]["origin"][2]]))[0]
+                                       - np.sqrt(truth["cell"]["outer"]["C"])),
            "t_detect_s": t_detect, "t_after_s": t_after, "timings_s": dict(rec.timings_s)}
     for g, e in errs.items():
         e = np.array(e)

@@ -20,6 +20,7 @@ camera's own model: calibration is benchmarked apart). The same set can be recon
 Then ``bench_recon.evaluate`` reconstructs it from those files and compares with the truth, and
 one table is printed: images used, soil-volume error and reported σ (% of the true volume),
 membrane-target 3D RMS error and RMS(error/σ) per coordinate, pedestal and cap marker-corner RMS,
+the fitted cell's outer radius at the true cell's mid-height minus the true one (not judged),
 and pass/fail against issue 3's limits (ChArUco membrane: RMS ≤ 10 µm and volume within 0.02 %;
 ArUco: RMS ≤ 30 µm and 0.05 %; uncertainties consistent within 2×, i.e. membrane RMS(error/σ)
 in [0.5, 2] and |volume error| ≤ 2 σ). Results are also kept in ``DIR/results.json``.
@@ -91,7 +92,7 @@ def _um(r: dict, key: str) -> str:
 
 def print_table(rows: list[tuple[Scenario, float, dict | None, str | None]]) -> None:
     head = (f"{'scenario':19} {'style':7} {'scale':>5} {'images':>6} {'vol err %':>9} {'σ %':>7} "
-            f"{'err/σ':>6} {'memb µm':>7} {'n':>4} {'e/σ':>5} {'ped µm':>7} {'cap µm':>7}  result")
+            f"{'err/σ':>6} {'memb µm':>7} {'n':>4} {'e/σ':>5} {'ped µm':>7} {'cap µm':>7} {'cell µm':>7}  result")
     print(head)
     print("-" * len(head))
     for sc, scale, r, err in rows:
@@ -104,7 +105,7 @@ def print_table(rows: list[tuple[Scenario, float, dict | None, str | None]]) -> 
         print(f"{sc.name:19} {r['style']:7} {scale:5.2f} {r['images_used']:>3}/{r['images']:<2} "
               f"{r['volume_err_pct']:+9.4f} {vs:7.4f} {zv:+6.1f} {_um(r, 'membrane_rms_mm')} "
               f"{r.get('membrane_n', 0):4d} {r.get('membrane_err_over_sigma', float('nan')):5.2f} "
-              f"{_um(r, 'pedestal_rms_mm')} {_um(r, 'cap_rms_mm')}  "
+              f"{_um(r, 'pedestal_rms_mm')} {_um(r, 'cap_rms_mm')} {_um(r, 'cell_radius_err_mm')}  "
               + ("pass" if ok else "FAIL: " + "; ".join(why)))
     done = [r for _, _, r, _ in rows if r is not None and r["volume_sigma_pct"] > 0]
     if len(done) > 1:
