@@ -29,27 +29,13 @@ from recon.pipeline import reconstruct as reconstruct_detections
 from recon.rig import RigGeometry
 from recon.strain import local_strains
 from recon.targets import TargetLayout
-from tests.fakes.clock import SimClock
 from tests.fakes.render import render_photo_set
-from tests.fakes.world import default_world
+from tests.fakes.world import default_world, sheared_world
 
 CONFIG = Path(__file__).resolve().parents[1] / "config"
 SCALE = 0.2
 EVERY_OTHER_STATION = range(0, 48, 2)
 VOLUME_TOL = 5e-4                  # issue 3: soil volume within 0.05 % of the truth
-
-
-def sheared_world(style: str, displacement_mm: float):
-    """The default sand specimen sheared at 1 mm/min under 100 kPa, stopped, drainage shut."""
-    clock = SimClock(speed=None)
-    world = default_world(clock=clock, layout=style)
-    world.set_pressure_target("cell", 100.0)
-    clock.advance(60)
-    world.set_platen_rate(1.0)
-    clock.advance(displacement_mm * 60)
-    world.set_platen_rate(0.0)
-    world.set_valve_open(False)
-    return world
 
 
 def photograph(world, d: Path, stations=None) -> dict:

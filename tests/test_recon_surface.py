@@ -205,16 +205,8 @@ def world_points(truth: dict) -> dict:
 
 
 def sheared_world(style: str, displacement_mm: float):
-    from tests.fakes.clock import SimClock
-    from tests.fakes.world import default_world
-    clock = SimClock(speed=None)
-    w = default_world(clock=clock, layout=style)
-    w.set_pressure_target("cell", 100.0)
-    clock.advance(60.0)
-    w.set_platen_rate(1.0)
-    clock.advance(displacement_mm * 60.0)
-    w.set_platen_rate(0.0)
-    return w
+    from tests.fakes.world import sheared_world as world
+    return world(style, displacement_mm)
 
 
 @pytest.mark.parametrize("style", ["charuco", "aruco"])

@@ -29,19 +29,11 @@ import numpy as np  # noqa: E402
 
 def render_set(style: str, scale: float, out: Path, displacement_mm: float = 6.0,
                jpeg: bool = False) -> Path:
-    from tests.fakes.clock import SimClock
     from tests.fakes.render import render_photo_set
-    from tests.fakes.world import default_world
+    from tests.fakes.world import sheared_world
     if (out / "truth.json").exists():
         return out
-    clock = SimClock(speed=None)
-    world = default_world(clock=clock, layout=style)
-    world.set_pressure_target("cell", 100.0)
-    clock.advance(60)
-    world.set_platen_rate(1.0)
-    clock.advance(displacement_mm * 60)
-    world.set_platen_rate(0.0)
-    world.set_valve_open(False)
+    world = sheared_world(style, displacement_mm)
     print(f"rendering {style} set at scale {scale} into {out} ...", flush=True)
     render_photo_set(world, out, scale=scale, jpeg=jpeg,
                      progress=lambda i, n, s: print(f"\r  {i}/{n}", end="", flush=True))

@@ -304,6 +304,21 @@ def default_world(clock: SimClock | None = None, soil: str = "sand", layout: str
     return World(config=config, layout=layout, clock=clock)
 
 
+def sheared_world(style: str | TargetLayout = "charuco", displacement_mm: float = 6.0,
+                  cell_kPa: float = 100.0) -> World:
+    """The default sand specimen under ``cell_kPa``, sheared ``displacement_mm`` at 1 mm/min,
+    stopped, drainage shut: the state a photo step finds it in (its own manual clock)."""
+    clock = SimClock(speed=None)
+    world = default_world(clock=clock, layout=style)
+    world.set_pressure_target("cell", cell_kPa)
+    clock.advance(60.0)
+    world.set_platen_rate(1.0)
+    clock.advance(displacement_mm * 60.0)
+    world.set_platen_rate(0.0)
+    world.set_valve_open(False)
+    return world
+
+
 def load_world(world_toml: str | Path | None, targets_toml: str | Path | None,
                clock: SimClock | None = None) -> World:
     """A world from config files (either may be None for the embedded default)."""
