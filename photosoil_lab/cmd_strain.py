@@ -37,7 +37,8 @@ def run(args) -> int:
 
     from photosoil_lab.config import load_config
     from recon.io import write_json
-    from recon.strain import local_strains, shape_image, strain_map_image
+    from recon.strain import local_strains
+    from recon.strain_maps import shape_image, strain_map_image
     from recon.targets import TargetLayout
 
     layout = load_config(args.targets, TargetLayout)

@@ -12,8 +12,8 @@ import cv2
 import numpy as np
 import pytest
 
-from recon.strain import (StrainField, fit_axis, local_strains, material_coordinates,
-                          shape_image, strain_map_image)
+from recon.strain import StrainField, fit_axis, local_strains, material_coordinates
+from recon.strain_maps import shape_image, strain_map_image
 from recon.targets import TargetLayout
 
 LAYOUT = TargetLayout()                      # ChArUco sheet 24 × 14 squares, wraps once
