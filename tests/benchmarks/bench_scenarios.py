@@ -81,7 +81,7 @@ def judge(r: dict) -> tuple[bool, list[str]]:
         why.append(f"membrane RMS(err/σ) {z:.2f} outside [{1 / SIGMA_FACTOR:.1f}, {SIGMA_FACTOR:.0f}]")
     vs = r["volume_sigma_pct"]
     if not abs(r["volume_err_pct"]) <= SIGMA_FACTOR * vs:
-        why.append(f"|volume err| = {abs(r['volume_err_pct']) / vs:.1f} σ" if vs > 0 else "volume σ not reported")
+        why.append(f"|volume err| = {abs(r['volume_err_pct']) / vs:.2f} σ" if vs > 0 else "volume σ not reported")
     return not why, why
 
 
