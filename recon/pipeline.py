@@ -23,8 +23,7 @@ from recon.surface import SurfaceModel, SurfaceResult, fit_surface
 from recon.targets import TargetLayout
 from recon.triangulate import (WallCheck, ray_distance_triangulate, refine_through_cell,
                                wall_thickness_check)
-from recon.uncertainty import (ScaleCheck, point_sigma_factor, pooled, ring_circle_check,
-                               sighting_sigma)
+from recon.uncertainty import ScaleCheck, point_sigma_factor, pooled, ring_circle_check
 
 
 class ReconstructionError(ValueError):
@@ -47,14 +46,6 @@ class ReconOptions:
     # more). The estimate came within 0.05 mm of the true wall at half resolution and 0.18 mm at
     # quarter from any rig-file wall between 8 and 11 mm; the volume moves ≈ 0.13 % per mm
     wall_tol_mm: float = 0.3
-    # weight sightings by an image-noise model fitted to the residuals against the incidence
-    # angle (uncertainty.sighting_sigma). Measured on the half-resolution sand sets: ring
-    # corners 2.9 → 1.8 µm RMS, membrane corners and volumes unchanged, but the membrane's σ
-    # then shrink to a quarter of its errors (error/σ 2.1 → 4.2): off until that is understood
-    weight_by_obliquity: bool = False
-    volume_samples: int = 0          # > 1: the points' part of the volume σ by this many Monte
-                                     # Carlo refits instead of linear propagation (a check)
-    seed: int = 0
 
 
 @dataclass
@@ -70,7 +61,7 @@ class Reconstruction:
     surface_model: SurfaceModel | None
     surface: SurfaceResult | None
     volume_sigma_mm3: float                  # total: √(points² + model²)
-    volume_sigma_points_mm3: float           # from the points' uncertainties (Monte Carlo refits)
+    volume_sigma_points_mm3: float           # the points' σ propagated through the surface fit
     volume_sigma_model_mm3: float            # the surface's sampling error (grouped jackknife)
     marker_sigma_check: ScaleCheck           # rings' scatter / σ; > 1 scaled the marker corners' σ
     wall_check: WallCheck | None             # the wall thickness the water sightings prefer
@@ -84,7 +75,8 @@ def _water_groups(layout: TargetLayout) -> set[int]:
     if layout.membrane_style == "aruco":
         # a ChArUco sheet's own markers are left out: adding their corners to the sheet's
         # X-corners made the sheared-sand volume worse (−0.042 % vs +0.020 % at half
-        # resolution; see the closing note of issue 3) — to be understood, not hidden
+        # resolution, with the surface's old Fourier order of half the columns; not measured
+        # since) and fit_surface with their centres is wrong (issue 3's notes)
         ids |= set(groups["membrane"])
     return ids
 
@@ -133,16 +125,6 @@ def marker_centres_from_corners(points: dict[str, np.ndarray], sigma: dict[str, 
             centres[base] = np.mean([points[k] for k in ks], axis=0)
             sig[base] = np.sqrt(np.sum([sigma[k] ** 2 for k in ks], axis=0)) / 4
     return centres, sig
-
-
-def _cos_incidence(X: np.ndarray, d_water: np.ndarray, cell: CellQuadric) -> np.ndarray:
-    """|cos| of the angle between each ray in water and the horizontal radial direction from
-    the cell axis at its point (≈ the target surface's normal for a specimen near the axis)."""
-    q = X - cell.centre
-    radial = q - np.outer(q @ cell.axis, cell.axis)
-    radial /= np.maximum(np.linalg.norm(radial, axis=1, keepdims=True), 1e-9)
-    d = d_water / np.linalg.norm(d_water, axis=1, keepdims=True)
-    return np.abs(np.einsum("ij,ij->i", radial, d))
 
 
 def _marker_sigma_check(centres: dict[str, np.ndarray], centre_sig: dict[str, np.ndarray],
@@ -211,7 +193,6 @@ def reconstruct(detections: list[ImageDetections], camera: CameraModel, layout: 
         t = time.perf_counter()
         poses = [p if p is not None else Pose(np.eye(3), np.zeros(3)) for p in bundle.poses]
         keep = np.isfinite(X).all(1)[pid]
-        obs_sigma = None
         for round_ in range(2):
             ok = np.isfinite(X).all(1)
             prior = None
@@ -220,8 +201,7 @@ def reconstruct(detections: list[ImageDetections], camera: CameraModel, layout: 
             ref = refine_through_cell(np.where(ok[:, None], X, 0.0), img[keep], pid[keep], uv[keep],
                                       camera, poses, cell, ns, min_rays=options.min_rays,
                                       fit_cell=prior is not None, cell_prior=prior,
-                                      z_ref_mm=cell_report.get("z_ref_mm"),
-                                      obs_sigma_px=None if obs_sigma is None else obs_sigma[keep])
+                                      z_ref_mm=cell_report.get("z_ref_mm"))
             if round_ == 1:
                 break
             # reject sightings far off their point's reprojection (partly hidden or grazing
@@ -232,13 +212,7 @@ def reconstruct(detections: list[ImageDetections], camera: CameraModel, layout: 
             idx = np.flatnonzero(keep)
             keep[idx[bad]] = False
             X = ref.points
-            if options.weight_by_obliquity:
-                r_all = np.full((len(uv), 2), np.nan)
-                r_all[idx[~bad]] = ref.residuals_px[~bad]
-                cls = np.array([keys[p].startswith("corner:") for p in pid], int)
-                obs_sigma = sighting_sigma(r_all, _cos_incidence(X[pid], d_w, cell), cls,
-                                           ref.report["n_sightings_used"], ref.report["n_resolved"])
-            elif not bad.any():
+            if not bad.any():
                 break
         n_rejected = int(np.flatnonzero(~keep).size)
         if options.refine_cell:
@@ -251,9 +225,8 @@ def reconstruct(detections: list[ImageDetections], camera: CameraModel, layout: 
         if abs(wall.wall_mm - wall.nominal_mm) > max(options.wall_tol_mm, 5 * wall.sigma_mm):
             warnings.append(
                 f"wall_thickness: the water sightings fit a cell wall of {wall.wall_mm:.2f} ± "
-                f"{wall.sigma_mm:.2f} mm best, the rig file says wall_mm = {wall.nominal_mm:.2f} mm "
-                f"(≈ {0.13 * abs(wall.wall_mm - wall.nominal_mm):.2f} % of the volume): check [cell] "
-                "wall_mm (the volume is not trustworthy)")
+                f"{wall.sigma_mm:.2f} mm best, the rig file says wall_mm = {wall.nominal_mm:.2f} mm: "
+                "check [cell] wall_mm (the volume is not trustworthy)")
             say("WARNING: " + warnings[-1])
         # a point whose own sightings disagree more than the pooled σ0 says gets its own factor
         # (never below 1): few-ray points near a shear band were 7× their pooled σ
@@ -293,8 +266,7 @@ def reconstruct(detections: list[ImageDetections], camera: CameraModel, layout: 
     warnings += list(surf.warnings)
     # the pedestal and cap are rigid parts of known size: a refractive index or wall thickness
     # that is wrong scales the water side of the reconstruction and shows here first
-    nominal_r = rig.specimen.pedestal_diameter_mm / 2 if rig.specimen.pedestal_diameter_mm \
-        else rig.specimen.diameter_mm / 2 + rig.specimen.membrane_mm
+    nominal_r = rig.specimen.ring_radius_mm
     for name, face in (("pedestal", model.bottom), ("cap", model.top)):
         if face.measured and abs(face.ring_radius_mm - nominal_r) > options.ring_radius_tol_mm:
             dr = face.ring_radius_mm - nominal_r
@@ -306,25 +278,12 @@ def reconstruct(detections: list[ImageDetections], camera: CameraModel, layout: 
                 "not trustworthy)")
             say("WARNING: " + warnings[-1])
 
-    # volume uncertainty: the points' (linear propagation in fit_surface, or Monte Carlo refits)
-    t = time.perf_counter()
+    # volume uncertainty: the points' (propagated in fit_surface) and the surface model's
+    # sampling error (which points were measured)
     vol_sigma_points = surf.volume_points_sigma_mm3
-    if options.volume_samples > 1:
-        rng = np.random.default_rng(options.seed)
-        measured = {k: p for k, p in points.items() if k not in centres}
-        vols = []
-        for _ in range(options.volume_samples):
-            drawn = {k: p + (rng.normal(0.0, 1.0, 3) * sig[k] if np.isfinite(sig[k]).all() else 0.0)
-                     for k, p in measured.items()}
-            drawn.update(marker_centres_from_corners(drawn, {k: sig[k] for k in drawn})[0])
-            vols.append(fit_surface(drawn, layout, rig.specimen, use_membrane_markers=False,
-                                    jackknife_folds=0)[1].soil_volume_mm3)
-        vol_sigma_points = float(np.std(vols, ddof=1))
-    # the surface model's sampling error (which points were measured) adds to the points' own
     vol_sigma_model = surf.volume_jackknife_sigma_mm3
     vol_sigma = float(np.sqrt(np.nansum([vol_sigma_points ** 2, vol_sigma_model ** 2]))) \
         if np.isfinite([vol_sigma_points, vol_sigma_model]).any() else float("nan")
-    timings["volume_sigma"] = time.perf_counter() - t
     say(f"soil volume {surf.soil_volume_mm3:.1f} ± {vol_sigma:.1f} mm³ (points {vol_sigma_points:.1f}, "
         f"surface sampling {vol_sigma_model:.1f})")
     return Reconstruction(

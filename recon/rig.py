@@ -34,6 +34,13 @@ class SpecimenNominal:
     # diameter plus two membrane thicknesses, i.e. markers on the membrane over the platens)
     pedestal_diameter_mm: float | None = None
 
+    @property
+    def ring_radius_mm(self) -> float:
+        """Nominal radius of the pedestal and cap ring markers' surface (mm)."""
+        if self.pedestal_diameter_mm:
+            return self.pedestal_diameter_mm / 2
+        return self.diameter_mm / 2 + self.membrane_mm
+
 
 @dataclass(frozen=True)
 class RigGeometry:

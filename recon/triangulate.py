@@ -129,8 +129,7 @@ def refine_through_cell(points0: np.ndarray, image_index: np.ndarray, point_inde
                         max_iterations: int = 10, tol_mm: float = 1e-7, min_rays: int = 3,
                         huber_px: float | None = None, fit_cell: bool = False,
                         cell_prior: tuple[np.ndarray, np.ndarray] | None = None,
-                        z_ref_mm: float | None = None,
-                        obs_sigma_px: np.ndarray | None = None) -> RefinedPoints:
+                        z_ref_mm: float | None = None) -> RefinedPoints:
     """Gauss–Newton on the reprojection error through both walls, all points at once (3×3
     systems per point; with ``fit_cell`` also the cell's 7 parameters, Schur-eliminating the
     points). The forward model is ``project_through_cell`` (exact refraction); its Jacobian with
@@ -138,9 +137,6 @@ def refine_through_cell(points0: np.ndarray, image_index: np.ndarray, point_inde
     differences.
 
     ``sigma_px``: the image noise; None estimates it from the residuals (one value for all).
-    ``obs_sigma_px`` (M, 2): relative image noise of each sighting in u and v (e.g. from
-    ``recon.uncertainty.sighting_sigma``): residuals are weighted by 1/σ², and ``sigma_px`` /
-    the a-posteriori factor then scales these σ (≈ 1 when they are right).
     ``huber_px``: robust Huber weighting of sightings beyond this many pixels.
     ``cell_prior``: (params (7,), covariance (7, 7)) in the gauge of ``z_ref_mm`` (default the
     cell's centre height), e.g. from ``fit_cell_quadric``'s report; recommended with
@@ -162,10 +158,8 @@ def refine_through_cell(points0: np.ndarray, image_index: np.ndarray, point_inde
     n_iter = 0
     converged = False
     h_cell = 1e-4 * _param_scales(cell)
-    inv_s = np.ones((M, 2)) if obs_sigma_px is None else 1.0 / np.asarray(obs_sigma_px, float)
     for n_iter in range(1, max_iterations + 1):
-        r_px, J, valid, dirs = _linearise(X[pidx], uv, camera, Rs, Cs, cur_cell, ns, dirs)
-        r, J = r_px * inv_s, J * inv_s[:, :, None]
+        r, J, valid, dirs = _linearise(X[pidx], uv, camera, Rs, Cs, cur_cell, ns, dirs)
         use = valid & obs_ok & np.all(np.isfinite(X[pidx]), 1)
         w = np.ones(M)
         if huber_px is not None:
@@ -179,8 +173,8 @@ def refine_through_cell(points0: np.ndarray, image_index: np.ndarray, point_inde
         Hpp_ok = np.where(ok[:, None, None], Hpp, _I3)
         Hinv = np.linalg.inv(Hpp_ok)
         if fit_cell:
-            Jc = _cell_jacobian(X[pidx], camera, Rs, Cs, cur_cell, ns, dirs, z_ref, h_cell, r_px, uv)
-            Jc = np.where(use[:, None, None], Jc * inv_s[:, :, None], 0.0) * np.sqrt(w)[:, None, None]
+            Jc = _cell_jacobian(X[pidx], camera, Rs, Cs, cur_cell, ns, dirs, z_ref, h_cell, r, uv)
+            Jc = np.where(use[:, None, None], Jc, 0.0) * np.sqrt(w)[:, None, None]
             Jw = J0 * np.sqrt(w)[:, None, None]
             rw = r0 * np.sqrt(w)[:, None]
             Hpc = np.zeros((P, 3, 7))
@@ -211,16 +205,14 @@ def refine_through_cell(points0: np.ndarray, image_index: np.ndarray, point_inde
             converged = True
             break
     # final residuals, covariance
-    r_px, J, valid, dirs = _linearise(X[pidx], uv, camera, Rs, Cs, cur_cell, ns, dirs)
-    r, J = r_px * inv_s, J * inv_s[:, :, None]
+    r, J, valid, dirs = _linearise(X[pidx], uv, camera, Rs, Cs, cur_cell, ns, dirs)
     use = valid & obs_ok & np.all(np.isfinite(X[pidx]), 1)
     r0 = np.where(use[:, None], r, 0.0)
     J0 = np.where(use[:, None, None], J, 0.0)
     Hpp, _, n_obs = _accumulate(J0, r0, np.where(use, 1.0, 0.0), pidx, P)
     ok = (n_obs >= min_rays) & np.all(np.isfinite(X), 1)
     e2 = (r0 * r0).sum(1)
-    e2_px = (np.where(use[:, None], r_px, 0.0) ** 2).sum(1)
-    ssq = np.bincount(pidx, weights=e2_px, minlength=P)
+    ssq = np.bincount(pidx, weights=e2, minlength=P)
     rms = np.where(ok, np.sqrt(ssq / np.maximum(n_obs, 1)), np.nan)
     n_unknown = 3 * int(ok.sum()) + (7 if fit_cell else 0)
     dof = 2 * int(use[ok[pidx]].sum()) - n_unknown
@@ -229,8 +221,8 @@ def refine_through_cell(points0: np.ndarray, image_index: np.ndarray, point_inde
     Hinv = np.linalg.inv(np.where(ok[:, None, None], Hpp, _I3))
     cov = s * s * Hinv
     if fit_cell:
-        Jc = _cell_jacobian(X[pidx], camera, Rs, Cs, cur_cell, ns, dirs, z_ref, h_cell, r_px, uv)
-        Jc = np.where(use[:, None, None], Jc * inv_s[:, :, None], 0.0)
+        Jc = _cell_jacobian(X[pidx], camera, Rs, Cs, cur_cell, ns, dirs, z_ref, h_cell, r, uv)
+        Jc = np.where(use[:, None, None], Jc, 0.0)
         Hpc = np.zeros((P, 3, 7))
         np.add.at(Hpc, pidx, np.einsum("mki,mkj->mij", J0, Jc))
         Hpc = np.where(ok[:, None, None], Hpc, 0.0)
@@ -247,7 +239,7 @@ def refine_through_cell(points0: np.ndarray, image_index: np.ndarray, point_inde
     for p in np.nonzero(~ok)[0]:
         reason[p] = (f"seen in {n_given[p]} image(s), {n_obs[p]} usable through the cell; "
                      f"need {min_rays}")
-    res = np.where(use[:, None], r_px, np.nan)
+    res = np.where(use[:, None], r, np.nan)
     report = {"iterations": n_iter, "converged": converged, "sigma_px_posterior": s_post,
               "sigma_px_used": s, "n_sightings_used": int(use.sum()),
               "n_sightings_unusable": int((~use).sum()), "n_resolved": int(ok.sum()),

@@ -16,14 +16,14 @@ Three corrections, in the order the pipeline applies them:
   their σ predict, is the a-posteriori factor of marker corners in water, applied to every
   marker corner there (the rings' and an ArUco membrane's: the same detector through the same
   cell). Factors 1.8–1.9 at half resolution, 2.2–4.3 at quarter.
-- ``sighting_sigma`` (optional, off by default): an image-noise model per sighting from the
-  residuals against the incidence angle. It improves the rings' accuracy (2.9 → 1.8 µm) but
-  the membrane's σ then shrink to a quarter of its errors, which stay as they were.
 Measured after the first two (tests/benchmarks/bench_recon.py, RMS(error/σ) of target
 corners; half / quarter resolution): ChArUco sheet 1.67 / 1.03 and 0.53 unsheared, ArUco
 membrane 1.71 / 0.78, rings 0.70–0.96; before them 2.09, 3.58 and 1.4–3.7.
 
-Not used, measured: the membrane's own smoothness (each point's radius against a local
+Tried and not kept, measured: weighting each sighting by an image-noise model fitted to the
+residuals against the incidence angle (ChArUco corners: 0.01 px frontal, 0.04–0.06 px in v
+beyond 45°) made the rings' corners 2.9 → 1.8 µm RMS but left the membrane's errors as they
+were while its σ shrank to a quarter. The membrane's own smoothness (each point's radius against a local
 quadratic through its 12 neighbours) gave factors of 0.2–5.5 where the truth said 0.5–2.1 — the
 errors are correlated between neighbours and a shear band breaks the smoothness.
 
@@ -78,41 +78,6 @@ def pooled(checks: list[ScaleCheck]) -> ScaleCheck:
     obs = float(np.sqrt(sum(c.n * c.observed_mm ** 2 for c in use) / n))
     pred = float(np.sqrt(sum(c.n * c.predicted_mm ** 2 for c in use) / n))
     return ScaleCheck(obs / pred, n, obs, pred)
-
-
-def sighting_sigma(residuals_px: np.ndarray, cos_incidence: np.ndarray, classes: np.ndarray,
-                   n_used: int, n_points: int, bins: int = 6, min_per_bin: int = 100) -> np.ndarray:
-    """Image noise (M, 2) px of every sighting, in u and v, from a first fit's residuals.
-
-    Detection is far noisier on a target seen obliquely (on the rendered sand, ChArUco corners:
-    0.01 px frontal, 0.04–0.06 px in v beyond 45°), so one σ0 for all over-weights the oblique
-    sightings and understates every point's σ. Per target class (e.g. chessboard corners, marker
-    corners) the residuals are binned by ``cos_incidence`` (|cos| of the angle between the ray in
-    water and the surface normal) into equal-count bins; each bin's RMS per axis, times
-    √(2m / (2m − 3p)) for the m sightings and p points the first fit used, is its σ; sightings
-    get σ interpolated linearly in cos between bin centres. Rows with NaN residuals get the σ of
-    their class and obliquity all the same (they may be used later)."""
-    r = np.asarray(residuals_px, float)
-    c = np.asarray(cos_incidence, float)
-    cls = np.asarray(classes)
-    out = np.full(r.shape, np.nan)
-    dof = np.sqrt(2 * n_used / max(2 * n_used - 3 * n_points, 1))
-    good = np.all(np.isfinite(r), 1) & np.isfinite(c)
-    all_rms = np.sqrt(np.nanmean(r[good] ** 2, axis=0)) * dof if good.any() else np.full(2, np.nan)
-    for k in np.unique(cls):
-        m = cls == k
-        g = m & good
-        nb = int(min(bins, g.sum() // min_per_bin))
-        if nb < 1:
-            out[m] = all_rms
-            continue
-        edges = np.quantile(c[g], np.linspace(0, 1, nb + 1))
-        which = np.clip(np.searchsorted(edges, c[g], side="right") - 1, 0, nb - 1)
-        centre = np.array([np.median(c[g][which == b]) for b in range(nb)])
-        rms = np.array([np.sqrt(np.mean(r[g][which == b] ** 2, axis=0)) for b in range(nb)]) * dof
-        cm = np.where(np.isfinite(c[m]), c[m], np.median(c[g]))
-        out[m] = np.column_stack([np.interp(cm, centre, rms[:, a]) for a in range(2)])
-    return out
 
 
 def point_sigma_factor(rms_px: np.ndarray, n_obs: np.ndarray, sigma0_px: float) -> np.ndarray:

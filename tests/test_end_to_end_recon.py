@@ -158,9 +158,8 @@ def wall_cases(photo_set, tmp_path_factory):
         path = tmp / f"rig-{wall}.toml"
         path.write_text(text.replace(line, f"wall_mm = {wall} "))
         rig = load_config(path, RigGeometry)
-        rec = reconstruct_detections(detections, camera, layout, rig, ReconOptions(volume_samples=0))
-        sp = rig.specimen
-        nominal_r = sp.pedestal_diameter_mm / 2 if sp.pedestal_diameter_mm else sp.diameter_mm / 2 + sp.membrane_mm
+        rec = reconstruct_detections(detections, camera, layout, rig, ReconOptions())
+        nominal_r = rig.specimen.ring_radius_mm
         dr = (rec.surface_model.bottom.ring_radius_mm - nominal_r, rec.surface_model.top.ring_radius_mm - nominal_r)
         err = rec.surface.soil_volume_mm3 / truth["soil_volume_mm3"] - 1
         water_rms = np.nanmedian(list(rec.point_rms_px.values()))

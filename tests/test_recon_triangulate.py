@@ -220,30 +220,6 @@ def test_refinement_beats_ray_distance_with_cameras_at_different_ranges(noise_px
     assert ref.report["converged"]
 
 
-def test_per_sighting_noise_weights_the_refinement():
-    """Half the sightings 5× noisier than the rest: weighting by the known per-sighting σ
-    (obs_sigma_px) beats equal weights, and its σ match the scatter (posterior factor ≈ 1)."""
-    cell, cam, poses, P, I, J, uv0 = _scene(seed=9, n_points=300)
-    rng = np.random.default_rng(10)
-    s_obs = np.where(rng.random(len(I)) < 0.5, 0.02, 0.10)[:, None] * np.ones(2)
-    uv = uv0 + rng.normal(0, 1, uv0.shape) * s_obs
-    O, D = _rays(cam, poses, I, uv)
-    q, w, ok = trace_into_water(O, D, cell, *NS)
-    rt = ray_distance_triangulate(q, w, J, len(P))
-    equal = refine_through_cell(rt.points, I, J, uv, cam, poses, cell, NS)
-    weighted = refine_through_cell(rt.points, I, J, uv, cam, poses, cell, NS, obs_sigma_px=s_obs)
-    e_eq = float(np.sqrt(np.nanmean(np.sum((equal.points - P) ** 2, 1))))
-    e_w = float(np.sqrt(np.nanmean(np.sum((weighted.points - P) ** 2, 1))))
-    z = (weighted.points - P) / weighted.sigma
-    print(f"\nequal weights {e_eq * 1e3:.2f} µm, weighted {e_w * 1e3:.2f} µm; weighted RMS(error/σ) "
-          f"{np.sqrt(np.nanmean(z ** 2)):.2f}, posterior factor {weighted.report['sigma_px_posterior']:.2f}")
-    assert e_w < 0.8 * e_eq
-    assert weighted.report["sigma_px_posterior"] == pytest.approx(1.0, rel=0.1)
-    assert 0.8 < np.sqrt(np.nanmean(z ** 2)) < 1.25
-    # residuals stay in pixels
-    assert np.nanmax(np.abs(weighted.residuals_px)) > 0.2
-
-
 @pytest.mark.parametrize("rig_wall", [8.0, 9.15, 9.65, 11.0])
 def test_the_sightings_tell_which_wall_thickness_they_went_through(rig_wall):
     """Sightings made through a 9.65 mm wall, refined with the rig file's wall: one Gauss–Newton

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from recon.uncertainty import point_sigma_factor, pooled, ring_circle_check, sighting_sigma
+from recon.uncertainty import point_sigma_factor, pooled, ring_circle_check
 
 
 def ring(n=16, radius=36.0, tilt_rad=0.01):
@@ -36,26 +36,6 @@ def test_pooled_rings_and_too_few_markers():
     assert b.factor < p.factor < a.factor and p.n == 32
     assert np.isnan(ring_circle_check(ring(5), np.full((5, 3), 0.001)).factor)
     assert np.isnan(pooled([]).factor)
-
-
-def test_sighting_sigma_follows_the_noise_with_obliquity():
-    """Noise that grows as the target turns away, per axis and per class, from the residuals."""
-    rng = np.random.default_rng(2)
-    m = 6000
-    cos_inc = rng.uniform(0.2, 1.0, m)
-    cls = rng.integers(0, 2, m)
-    true = np.column_stack([0.01 / cos_inc, 0.02 / cos_inc ** 2]) * np.where(cls == 1, 1.0, 3.0)[:, None]
-    # residuals of a fit with 3 unknowns per 12 sightings: variance down by 1 − 3/(2·12)·2
-    n_pts = m // 12
-    shrink = np.sqrt(1 - 3 * n_pts / (2 * m))
-    res = rng.normal(0, 1, (m, 2)) * true * shrink
-    res[::50] = np.nan                                   # rejected sightings still get a σ
-    est = sighting_sigma(res, cos_inc, cls, n_used=m, n_points=n_pts)
-    assert np.all(np.isfinite(est))
-    mid = (cos_inc > 0.35) & (cos_inc < 0.9)             # interpolation is linear between bins
-    ratio = est[mid] / true[mid]
-    assert np.median(ratio) == pytest.approx(1.0, abs=0.08)
-    assert np.percentile(np.abs(ratio - 1), 90) < 0.35
 
 
 def test_point_factor_only_raises_the_sigma_of_points_that_disagree_with_themselves():
