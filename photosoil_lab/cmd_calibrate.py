@@ -31,14 +31,12 @@ from __future__ import annotations
 
 import argparse
 import datetime as _dt
-import json
-import math
 import sys
 import tomllib
 from dataclasses import asdict, fields
 from pathlib import Path
 
-from photosoil_lab.config import ConfigError, config_from_dict, load_config
+from photosoil_lab.config import ConfigError, config_from_dict, load_config, toml_value
 from recon.calibration import (CalibrationBoard, CalibrationError, PhotoModelerCamera,
                                calibrate_charuco, detect_board)
 from recon.camera import CameraModel
@@ -58,37 +56,20 @@ class CameraFileError(ConfigError):
 # ----------------------------------------------------------------------------------------------
 # The camera file
 # ----------------------------------------------------------------------------------------------
-def _toml_value(v) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        return "nan" if math.isnan(v) else ("inf" if v > 0 else "-inf") if math.isinf(v) \
-            else repr(v)
-    if isinstance(v, str):
-        return json.dumps(v, ensure_ascii=False)  # JSON's escapes are valid TOML basic strings
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    if isinstance(v, dict):
-        return "{" + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + "}"
-    raise TypeError(f"cannot write {type(v).__name__} {v!r} to TOML")
-
-
 def write_camera_file(path: str | Path, camera: CameraModel, calibration: dict) -> Path:
     """Write ``camera`` and a ``[calibration]`` record (flat values, lists, small tables)."""
     path = Path(path)
     lines = ["# PhotoSoil Lab camera file: OpenCV pinhole + Brown distortion at one image size.",
              "# Pixels: (0, 0) is the centre of the top-left pixel, x right, y down.",
-             f"format = {_toml_value(CAMERA_FORMAT)}", "", "[camera]"]
-    lines += [f"{k} = {_toml_value(getattr(camera, k))}" for k in _CAMERA_KEYS]
+             f"format = {toml_value(CAMERA_FORMAT)}", "", "[camera]"]
+    lines += [f"{k} = {toml_value(getattr(camera, k))}" for k in _CAMERA_KEYS]
     lines += ["", "[calibration]"]
     tables = {k: v for k, v in calibration.items() if isinstance(v, dict)}
     for k, v in calibration.items():
         if k not in tables:
-            lines.append(f"{k} = {_toml_value(v)}")
+            lines.append(f"{k} = {toml_value(v)}")
     for k, v in tables.items():
-        lines += ["", f"[calibration.{k}]"] + [f"{kk} = {_toml_value(vv)}" for kk, vv in v.items()]
+        lines += ["", f"[calibration.{k}]"] + [f"{kk} = {toml_value(vv)}" for kk, vv in v.items()]
     path.write_text("\n".join(lines) + "\n", encoding="utf-8")
     return path
 

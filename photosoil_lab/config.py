@@ -13,6 +13,8 @@ Every error is one ``ConfigError`` naming the file, the key, the value and what 
 from __future__ import annotations
 
 import dataclasses
+import json
+import math
 import tomllib
 import types
 import typing
@@ -158,3 +160,22 @@ def _convert(value: Any, tp: Any, source: str, table: str, key: str, sub: str) -
     if tp is Any:
         return value
     raise TypeError(f"config schema uses an unsupported type {tp!r} for {key}")
+
+
+def toml_value(v) -> str:
+    """One value in TOML syntax (the writing side of this module's files: camera files, the
+    benchmark scenarios' rig and layout files)."""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        return "nan" if math.isnan(v) else ("inf" if v > 0 else "-inf") if math.isinf(v) \
+            else repr(v)
+    if isinstance(v, str):
+        return json.dumps(v, ensure_ascii=False)  # JSON's escapes are valid TOML basic strings
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{k} = {toml_value(x)}" for k, x in v.items()) + "}"
+    raise TypeError(f"cannot write {type(v).__name__} {v!r} to TOML")

@@ -36,6 +36,7 @@ import math
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+from photosoil_lab.config import toml_value
 from recon.rig import CellNominal, RigGeometry, SpecimenNominal
 from recon.targets import (ArucoGrid, CellStickers, CharucoSheet, ControlPost, MarkerRing,
                            TargetLayout)
@@ -243,22 +244,6 @@ SCENARIOS: dict[str, Scenario] = _build()
 
 
 # ---- the files the product reads ------------------------------------------------------------
-def _toml_value(v) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        if not math.isfinite(v):
-            raise ValueError(f"{v!r} cannot be written to TOML")
-        return repr(v)
-    if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(v, (tuple, list)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    raise TypeError(f"cannot write {type(v).__name__} {v!r} to TOML")
-
-
 def to_toml(obj, skip: tuple[str, ...] = ()) -> str:
     """A frozen config dataclass as TOML that ``photosoil_lab.config.load_config`` reads back
     to an equal object (nested dataclasses as tables, tuples of them as arrays of tables; None
@@ -277,7 +262,7 @@ def to_toml(obj, skip: tuple[str, ...] = ()) -> str:
         elif isinstance(v, tuple) and v and all(dataclasses.is_dataclass(x) for x in v):
             arrays.append((f.name, v))
         else:
-            lines.append(f"{f.name} = {_toml_value(v)}")
+            lines.append(f"{f.name} = {toml_value(v)}")
     for name, v in tables:
         lines += ["", f"[{name}]", to_toml(v).rstrip("\n")]
     for name, items in arrays:
