@@ -289,8 +289,10 @@ def test_reconstructed_strains_match_the_strains_of_the_true_points(strain_pair)
         print(f"  {c}: photos − true points RMS {rms:.2e} (the points' reported σ predict "
               f"{p['predicted_rms'][c]:.2e}), max {np.nanmax(np.abs(diff)):.2e}; true range "
               f"{np.nanmin(getattr(t, c)):+.4f} … {np.nanmax(getattr(t, c)):+.4f}")
-        # measured (scale 0.2): ChArUco 0.4–0.5 × the prediction (the points' errors are
-        # correlated and partly cancel in differences), ArUco 1.0–1.1 ×
+        # one-sided on purpose: the reported σ must not understate the strain error. Measured
+        # (scale 0.2): ArUco 1.0–1.1 × the prediction, ChArUco 0.4–0.5 × — its σ overstate
+        # strains 2–2.5× (the points' errors are correlated and partly cancel in differences
+        # of neighbours), outside issue 3's factor of 2: open, noted in the issue
         assert rms < UNCERTAINTY_FACTOR * p["predicted_rms"][c]
     # the membrane is held at both ends: its mean vertical stretch is the specimen's
     expected = p["truths"]["cur"]["specimen"]["height_mm"] / p["truths"]["ref"]["specimen"]["height_mm"] - 1

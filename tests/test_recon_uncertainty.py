@@ -38,12 +38,18 @@ def test_pooled_rings_and_too_few_markers():
     assert np.isnan(pooled([]).factor)
 
 
-def test_point_factor_only_raises_the_sigma_of_points_that_disagree_with_themselves():
-    rms = np.array([0.03, 0.03, 0.12, np.nan, 0.2])
-    n = np.array([12, 4, 6, 0, 1])
-    f = point_sigma_factor(rms, n, sigma0_px=0.03 / np.sqrt(2))
-    # 12 sightings at the pooled level: s = rms·√(n/(2n−3)) ≈ σ0 → 1 (never below)
-    assert f[0] == pytest.approx(np.sqrt(24 / 21), rel=1e-9)    # the dof correction only
-    assert f[1] > 1.0                                  # 4 sightings: fewer dof, s above σ0
-    assert f[2] == pytest.approx(0.12 * np.sqrt(6 / 9) / (0.03 / np.sqrt(2)), rel=1e-9)
-    assert f[3] == 1.0 and f[4] == 1.0                 # unresolved / one sighting: left alone
+def test_point_factor_is_1_for_points_at_the_pooled_noise_and_grows_for_those_above_it():
+    """Residuals drawn at the pooled σ0 (with the 3 dof a point's fit takes) give factors near 1
+    whatever the ray count; a point 3× noisier than the pool gets ≈ 3; none is below 1."""
+    rng = np.random.default_rng(4)
+    s0 = 0.03
+    for n in (4, 8, 16):
+        # residuals of a 3-parameter fit to n 2D sightings: 2n − 3 dof of noise s0
+        rms = np.sqrt(rng.chisquare(2 * n - 3, 4000) * s0 ** 2 / n)
+        f = point_sigma_factor(rms, np.full(4000, n), s0)
+        assert f.min() >= 1.0
+        assert np.median(f) == pytest.approx(1.0, abs=0.1)
+        f3 = point_sigma_factor(3 * rms, np.full(4000, n), s0)
+        assert np.median(f3) == pytest.approx(3.0 * np.sqrt((2 * n - 3 - 0.67) / (2 * n - 3)), rel=0.08)
+    nan = point_sigma_factor(np.array([np.nan, 0.2]), np.array([0, 1]), s0)
+    assert list(nan) == [1.0, 1.0]                   # unresolved / one sighting: left alone

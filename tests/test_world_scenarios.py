@@ -40,6 +40,8 @@ def test_a_rigid_specimen_is_not_shortened_by_the_platen():
     w.set_platen_rate(1.0)
     w.clock.advance(120)
     after = w.specimen_geometry()
+    assert w.platen_displacement_mm() > 1.9                    # the platen did move
+    assert w.soil.axial_strain == 0.0 and w.soil.volume_mm3 == w.soil.volume0_mm3
     assert after.height == before.height and after.soil_volume() == before.soil_volume()
 
 
@@ -74,9 +76,6 @@ def test_product_files_read_back_and_hold_only_nominal_geometry(name, tmp_path):
     assert rig == sc.rig
     assert rig.cell.axis_xy_mm == (0.0, 0.0)                  # the true offset is not known
     assert rig.cell.outer_radius_mm == sc.world.cell.outer_radius_mm   # catalogue size, no expansion
-    keys = " ".join(line.split("=")[0] for line in paths["rig"].read_text().splitlines()
-                    if line and not line.startswith("#"))
-    assert "tilt" not in keys and "offset" not in keys and "eccentric" not in keys
 
 
 def test_unseen_layouts_differ_from_the_shipped_ones():

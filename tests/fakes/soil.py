@@ -88,6 +88,14 @@ class _Specimen:
 
     # -- initial geometry -------------------------------------------------------------------
     @property
+    def suction_kPa(self) -> float:
+        return 0.0   # saturated / dry: overridden by UnsaturatedSoil
+
+    @property
+    def degree_of_saturation(self) -> float:
+        return 1.0
+
+    @property
     def height0_mm(self) -> float:
         return self._h0
 
@@ -226,14 +234,6 @@ class DrainedSand(_Specimen):
         sig_ref = params.reference_effective_stress_kPa
         self._target = self._drained_target(0.0, sig_ref)    # = 0: V0 is the volume at σ3'_ref
 
-    @property
-    def suction_kPa(self) -> float:
-        return 0.0
-
-    @property
-    def degree_of_saturation(self) -> float:
-        return 1.0
-
     # -- constitutive curves ----------------------------------------------------------------
     def peak_strain(self, sigma3_eff_kPa: float) -> float:
         """ε_peak = peak_strain_ref · (σ3'/p_ref)^b (σ3' floored at 1 kPa)."""
@@ -323,14 +323,6 @@ class RigidSpecimen(_Specimen):
 
     def __init__(self, height_mm: float, diameter_mm: float) -> None:
         super().__init__(height_mm, diameter_mm, void_ratio0=0.0)
-
-    @property
-    def suction_kPa(self) -> float:
-        return 0.0
-
-    @property
-    def degree_of_saturation(self) -> float:
-        return 1.0
 
     def advance(self, dt_s: float, d_axial_mm: float, *, cell_kPa: float, pore_water_kPa: float,
                 pore_air_kPa: float, drainage_open: bool) -> None:
