@@ -7,6 +7,12 @@ plane, a sagitta ½(κ_w a² + κ_h b²) inside a curved surface (~0.13 mm for a
 (``recon.surface``) iterates it with the fitted surface's curvature, for an ArUco membrane and
 for the platen rings.
 
+A marker measured at its four corners gets its centre from them (``centres_from_corners``): for
+the end rings and the faceted mesh. The surface fit then uses the corners, not that centre: it
+adds no data, and its sagitta correction, taken from the fitted surface's curvature between its
+own corners, would be set by the centre itself (a loop of gain −1: the steel cylinder read
+−0.086 %, a ChArUco sheet with its markers −0.30 %, from exact points).
+
 Ends: the pedestal's and cap's marker rings give each end face (``ring_face``: plane fitted to
 the ring's centres, its normal, shifted by the layout's offset) and its radius.
 """
@@ -37,6 +43,20 @@ def marker_centre_to_surface(centres: np.ndarray, normals: np.ndarray, half_widt
 
     s = sag(half_width_mm, curvature_width) + sag(half_height_mm, curvature_height)
     return np.asarray(centres, float) + np.asarray(s)[..., None] * np.asarray(normals, float)
+
+
+def centres_from_corners(points: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """``marker:<id>`` = the mean of its four corners ``marker:<id>:<k>`` (the corners' chord
+    plane's centre, as the diagonals' intersection is for a symmetric quad), for every marker
+    whose four corners are in ``points`` and whose centre is not."""
+    groups: dict[str, int] = {}
+    for key in points:
+        if key.startswith("marker:") and key.count(":") == 2:
+            base = key.rsplit(":", 1)[0]
+            groups[base] = groups.get(base, 0) + 1
+    return {base: np.mean([points[f"{base}:{k}"] for k in range(4)], axis=0)
+            for base, n in groups.items()
+            if base not in points and all(f"{base}:{k}" in points for k in range(4))}
 
 
 @dataclass(frozen=True)

@@ -36,8 +36,8 @@ from numpy.polynomial.legendre import leggauss
 
 from recon.membrane_layout import MembraneTarget, membrane_targets
 from recon.rig import SpecimenNominal
-from recon.specimen_geometry import (EndFace, cylinder_axis, fit_ring, marker_centre_to_surface,
-                                     ring_face)
+from recon.specimen_geometry import (EndFace, centres_from_corners, cylinder_axis, fit_ring,
+                                     marker_centre_to_surface, ring_face)
 from recon.surface_basis import band_columns, design, uniform_knots
 from recon.surface_model import SurfaceModel
 from recon.targets import TargetLayout
@@ -87,11 +87,16 @@ def fit_surface(points: dict[str, np.ndarray], layout: TargetLayout, specimen: S
                 ) -> tuple[SurfaceModel, SurfaceResult]:
     """Fit the membrane surface to 3D target points (global mm) and integrate the soil volume.
 
-    ``points``: "marker:<id>" (centres) / "corner:<id>" → (3,); other keys are ignored.
+    ``points``: "marker:<id>" (centres), "marker:<id>:<k>" (a marker's corners, OpenCV order)
+    and "corner:<id>" (chessboard corners) → (3,); other keys are ignored.
     ``marker_centres``: "chord" for triangulated centres (diagonals' intersection: corrected
-    onto the surface), "surface" when they already are surface points.
-    ``use_membrane_markers``: default True for an ArUco membrane, False for a ChArUco sheet
-    (its corners are unbiased and denser; its markers only add the detector's bias).
+    onto the surface; a marker given by its four corners alone gets their mean, for the end
+    rings and the faceted mesh), "surface" when they already are surface points.
+    ``use_membrane_markers``: whether the membrane markers' centres enter the fit (their
+    corners always do), default True for an ArUco membrane, False for a ChArUco sheet (its
+    chessboard corners are unbiased and denser; its markers' centres only add the detector's
+    bias). A centre whose marker has any corner in ``points`` is left out either way: it adds
+    no data and its sagitta correction is unstable (see ``recon.specimen_geometry``).
     ``smoothing``: weight of the surface's bending energy relative to the data (dimensionless,
     per unit area). ``end_weight``: weight of the platen-radius rows. ``outlier_mm``: points
     farther than this (and than 6 robust σ) from the first fit are left out and named.
@@ -114,10 +119,16 @@ def fit_surface(points: dict[str, np.ndarray], layout: TargetLayout, specimen: S
     targets = membrane_targets(layout)
     R0, t0 = specimen.diameter_mm / 2, specimen.membrane_mm
     on_surface = marker_centres == "surface"
+    if not on_surface:
+        points = {**points, **centres_from_corners(points)}
     if use_membrane_markers is None:
         use_membrane_markers = layout.membrane_style == "aruco"
+
+    def centre_used(key: str) -> bool:
+        return bool(use_membrane_markers) and not any(f"{key}:{k}" in points for k in range(4))
+
     mem = [t for k, t in targets.items() if k in points
-           and (t.kind == "corner" or use_membrane_markers)]
+           and (t.kind == "corner" or centre_used(k))]
     if len(mem) < 12:
         raise ValueError(f"surface fit: {len(mem)} membrane points measured; need ≥ 12 "
                          f"(membrane style {layout.membrane_style!r})")

@@ -79,8 +79,12 @@ def _ring_rows(points, layout: TargetLayout, model: SurfaceModel) -> list[np.nda
 
 
 def faceted_volume(points, layout: TargetLayout, model: SurfaceModel) -> float:
-    """The paper's volume: a triangle mesh through the target rows, closed by fans (mm³)."""
+    """The paper's volume: a triangle mesh through the target rows, closed by fans (mm³); NaN
+    with fewer than two rows of ≥ 3 points (the rows are marker centres and chessboard corners:
+    a marker known by its corners alone needs its centre added, as ``fit_surface`` does)."""
     rows = _ring_rows(points, layout, model)
+    if len(rows) < 2:
+        return float("nan")
     return float(_closed_row_mesh_volume(rows, model))
 
 

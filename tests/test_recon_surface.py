@@ -307,3 +307,66 @@ def test_propagated_point_sigma_matches_monte_carlo_refits():
           f"40 Monte Carlo refits {mc:.2f} mm³")
     # 40 draws give σ to ±11 %
     assert res.volume_points_sigma_mm3 == pytest.approx(mc, rel=0.3)
+
+
+# ---- markers given with their corners (the traps of issue 3's notes) -------------------------
+def corner_points(truth: dict, centres: bool = True) -> dict:
+    """What the pipeline triangulates: chessboard corners and every marker's four corners
+    (``marker:<id>:<k>``), and (``centres``) each marker's centre as the mean of its corners."""
+    out = {}
+    for key, t in truth.items():
+        if t["group"] not in ("membrane", "pedestal", "cap"):
+            continue
+        if "point" in t:
+            out[key] = np.array(t["point"])
+        else:
+            for k, c in enumerate(t["corners"]):
+                out[f"{key}:{k}"] = np.array(c)
+            if centres:
+                out[key] = np.mean(t["corners"], axis=0)
+    return out
+
+
+def _world_points_and_volume(world):
+    from tests.fakes.truth import target_truth
+    return target_truth(world), world.specimen_geometry().soil_volume()
+
+
+def test_a_charuco_sheets_markers_with_their_corners_give_the_true_volume():
+    """The sheet's markers' centres, each the mean of its own corners, made the fit read −0.30 %
+    (their sagitta correction came from the surface's curvature between their own corners,
+    which the centres then set: a loop of gain −1)."""
+    truth, V = _world_points_and_volume(sheared_world("charuco", 6.0))
+    pts = corner_points(truth)
+    for use in (True, None, False):
+        _, res = fit_surface(pts, TargetLayout(membrane_style="charuco"), SpecimenNominal(),
+                             use_membrane_markers=use, jackknife_folds=0)
+        assert abs(res.soil_volume_mm3 / V - 1) < 1e-4, (use, res.soil_volume_mm3 / V - 1)
+
+
+def test_steel_cylinder_exact_marker_corners_and_centres_give_its_volume():
+    """The rigid steel cylinder (a true cylinder): ArUco corners and centres by default read
+    −0.086 % (the centres' unstable sagitta loop); the corners alone are exact."""
+    import sys
+    sys.path.insert(0, str(Path(__file__).resolve().parent / "benchmarks"))
+    from scenarios import SCENARIOS, world_of
+    sc = SCENARIOS["steel_aruco_0"]
+    truth, V = _world_points_and_volume(world_of(sc))
+    for use in (None, True):
+        _, res = fit_surface(corner_points(truth), sc.layout, sc.rig.specimen,
+                             use_membrane_markers=use, jackknife_folds=0)
+        assert abs(res.soil_volume_mm3 / V - 1) < 1e-5, (use, res.soil_volume_mm3 / V - 1)
+
+
+def test_marker_corners_without_centres_give_the_same_volumes():
+    """Corners alone (no ``marker:<id>``): the faceted mesh and the end rings take each marker's
+    chord centre from its corners (this crashed the faceted mesh)."""
+    truth, V = _world_points_and_volume(sheared_world("aruco", 6.0))
+    layout = TargetLayout(membrane_style="aruco")
+    _, with_c = fit_surface(corner_points(truth), layout, SpecimenNominal(), jackknife_folds=0)
+    _, without = fit_surface(corner_points(truth, centres=False), layout, SpecimenNominal(),
+                             jackknife_folds=0)
+    assert not [w for w in without.warnings if "ring" in w], without.warnings
+    assert without.soil_volume_mm3 == pytest.approx(with_c.soil_volume_mm3, rel=1e-9)
+    assert without.faceted_volume_mm3 == pytest.approx(with_c.faceted_volume_mm3, rel=1e-9)
+    assert -0.06 < without.faceted_volume_mm3 / V - 1 < -0.005
