@@ -53,6 +53,17 @@ def test_geometry_reproduces_the_volume_it_was_built_for(eps_a, ratio):
     assert abs(g.height - g.H0 * (1 - eps_a)) < 1e-9
 
 
+def test_a_rigid_specimen_keeps_its_machined_shape_whatever_volume_it_is_given():
+    # the default specimen as "rigid": a 0.05 mm machined barrel with n = 2, 3 harmonics. The
+    # barrel solve would fit it to the volume given (its soil model's π R² H) and cancel it.
+    cfg = dataclasses.replace(WorldConfig(), soil="rigid")
+    sp = cfg.specimen
+    cylinder = np.pi * (sp.diameter_mm / 2) ** 2 * sp.height_mm
+    g = build_specimen(cfg, 0.0, cylinder, 0.0)
+    assert g.bulge == 0.0 and g.prep == sp.prep_bulge_mm
+    assert g.soil_volume() / cylinder - 1 > 1e-3          # the barrel's +0.14 %, not fitted away
+
+
 def _brute_force_deformed_volume(g, n_z=600, n_theta=256):
     """Volume of the *deformed* soil body, sliced in deformed coordinates: for each height and
     azimuth, the boundary radius is found by root-finding on the soil surface pulled back

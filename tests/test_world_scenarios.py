@@ -2,12 +2,15 @@
 specimen, unseen layouts — and the config files the product is given for them."""
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
 from photosoil_lab.config import load_config
 from recon.rig import RigGeometry
 from recon.targets import TargetLayout
+from tests.benchmarks.scenario_sets import STAMP, StaleSet, render, stamp_checked
 from tests.benchmarks.scenarios import SCENARIOS, STEEL_VOLUME_MM3, write_product_files, world_of
 from tests.fakes.truth import target_truth
 
@@ -108,3 +111,35 @@ def test_every_camera_frames_the_specimen_and_most_cell_stickers(name):
             inside = (uv[:, 0] > 0) & (uv[:, 0] < cam.width) & (uv[:, 1] > 0) & (uv[:, 1] < cam.height)
             assert inside.mean() >= need, (name, c, group, inside.mean())
 
+
+
+def _tiny(sc, **cell):
+    """The scenario photographed from 2 stations, with the cell's config changed by ``cell``."""
+    w = sc.world
+    rig = dataclasses.replace(w.rig, stations=2, camera_heights_mm=w.rig.camera_heights_mm[:1])
+    return dataclasses.replace(sc, world=dataclasses.replace(w, rig=rig, cell=dataclasses.replace(w.cell, **cell)))
+
+
+def test_a_cached_set_is_used_only_if_its_photos_are_the_scenarios(tmp_path):
+    sc = _tiny(SCENARIOS["steel_aruco_0"])
+    render(sc, 0.05, tmp_path)
+    assert (tmp_path / STAMP).exists() and len(list(tmp_path.glob("img_*.png"))) == 2
+    (tmp_path / "rig.geometry.toml").unlink()
+    render(sc, 0.05, tmp_path)                                   # cached and matching: files again
+    assert (tmp_path / "rig.geometry.toml").exists()
+    thicker = _tiny(SCENARIOS["steel_aruco_0"], wall_mm=sc.world.cell.wall_mm + 0.03)
+    with pytest.raises(StaleSet, match=r"cell\.wall_mm.*--rerender"):
+        render(thicker, 0.05, tmp_path)
+    with pytest.raises(StaleSet):
+        render(sc, 0.1, tmp_path)                                # another scale: other pixels
+    (tmp_path / STAMP).unlink()                                  # as rendered before stamps
+    with pytest.raises(StaleSet, match="--stamp"):
+        render(sc, 0.05, tmp_path)
+    with pytest.raises(StaleSet, match="cell"):                  # truth.json shows the other wall
+        stamp_checked(thicker, 0.05, tmp_path)
+    noisier = dataclasses.replace(sc, world=dataclasses.replace(
+        sc.world, render=dataclasses.replace(sc.world.render, noise_dn=2.0)))
+    with pytest.raises(StaleSet, match="pixels differ"):          # same truth, other photos
+        stamp_checked(noisier, 0.05, tmp_path)
+    stamp_checked(sc, 0.05, tmp_path)
+    render(sc, 0.05, tmp_path)

@@ -1,6 +1,7 @@
 """Reconstruction accuracy on the named scenarios of scenarios.py, judged against the issue's limits.
 
     .venv/bin/python tests/benchmarks/bench_scenarios.py [--scale S] [--only NAME[,NAME]] [--out DIR]
+                                                          [--rerender | --stamp]
     .venv/bin/python tests/benchmarks/bench_scenarios.py --list
 
 Scenarios: the paper's steel cylinder at 0/200/400/600 kPa with a ChArUco sheet and with ArUco
@@ -8,17 +9,22 @@ markers on the steel (``steel_<style>_<kPa>``), the sheared sand 4 mm off a tilt
 (``eccentric_<style>``), and two layouts the shipped configs do not know (``unseen_aruco4x4``,
 ``unseen_charuco6x6``). ``--list`` prints them.
 
-Each is rendered once, into ``DIR/<name>_<scale>`` (default DIR: out/bench/scenarios; skipped when
-``truth.json`` is already there; one set after another, the renderer using its 2 workers), with
-the files the product reads written beside the photos: ``targets.toml`` (the layout),
-``rig.geometry.toml`` (NOMINAL cell and specimen sizes only) and ``camera.toml`` (the simulated
-camera's own model: calibration is benchmarked apart). The same set can be reconstructed by hand:
+Each is rendered once, into ``DIR/<name>_<scale>`` (default DIR: out/bench/scenarios; one set
+after another, the renderer using its 2 workers) and stamped with a hash of what decides its
+pixels (``scenario.json``, see scenario_sets.py). A set already there is not rendered again: it
+is used only if its stamp is the scenario's as it is now, and otherwise reported STALE in the
+table (``--rerender`` renders stale sets anew; ``--stamp`` stamps sets rendered before stamps
+existed once truth.json and a re-rendered photo show they are the scenario's). Beside the photos
+are the files the product reads: ``targets.toml`` (the layout), ``rig.geometry.toml`` (NOMINAL
+cell and specimen sizes only: catalogue wall and indices, a rounded z-range) and ``camera.toml``
+(the simulated camera's own model: calibration is benchmarked apart). The reconstruction is given
+exactly these three files, read by the product's own readers, as by hand:
 
     photosoil reconstruct DIR/<set> --camera DIR/<set>/camera.toml \\
         --targets DIR/<set>/targets.toml --rig DIR/<set>/rig.geometry.toml --out /tmp/rec
 
-Then ``bench_recon.evaluate`` reconstructs it from those files and compares with the truth, and
-one table is printed: images used, soil-volume error and reported σ (% of the true volume),
+``bench_recon.evaluate`` reconstructs it from those files and compares with the truth, and one
+table is printed: images used, soil-volume error and reported σ (% of the true volume),
 membrane-target 3D RMS error and RMS(error/σ) per coordinate, pedestal and cap marker-corner RMS,
 the fitted cell's outer radius at the true cell's mid-height minus the true one (not judged),
 and pass/fail against issue 3's limits (ChArUco membrane: RMS ≤ 10 µm and volume within 0.02 %;
@@ -44,8 +50,12 @@ for _v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
+import cv2  # noqa: E402
+
+from photosoil_lab.cmd_calibrate import check_camera_size, read_camera_file  # noqa: E402
 from tests.benchmarks.bench_recon import evaluate  # noqa: E402
-from tests.benchmarks.scenarios import SCENARIOS, Scenario, render  # noqa: E402
+from tests.benchmarks.scenario_sets import StaleSet, clear, render, stamp_checked  # noqa: E402
+from tests.benchmarks.scenarios import SCENARIOS, Scenario  # noqa: E402
 
 LIMITS = {"charuco": (0.010, 0.02), "aruco": (0.030, 0.05)}   # membrane RMS mm, |volume| %
 SIGMA_FACTOR = 2.0
@@ -115,6 +125,26 @@ def print_table(rows: list[tuple[Scenario, float, dict | None, str | None]]) -> 
               f"(1 if σ is right), median |err|/σ {np.median(np.abs(z)):.2f}")
 
 
+def stamp_sets(chosen: list[Scenario], args) -> int:
+    """``--stamp``: check and stamp the chosen sets that have a truth.json but no stamp."""
+    bad = 0
+    for sc in chosen:
+        scale = args.scale or sc.scale
+        set_dir = args.out / f"{sc.name}_{scale:g}"
+        if not (set_dir / "truth.json").exists():
+            print(f"{sc.name}: no set at {set_dir}")
+            continue
+        t0 = time.perf_counter()
+        try:
+            path = stamp_checked(sc, scale, set_dir)
+            print(f"{sc.name}: {json.loads(path.read_text())['stamped_by']} "
+                  f"({time.perf_counter() - t0:.0f} s)", flush=True)
+        except StaleSet as exc:
+            bad += 1
+            print(f"{sc.name}: NOT stamped: {exc}", flush=True)
+    return 1 if bad else 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scale", type=float, default=None,
@@ -123,16 +153,31 @@ def main() -> int:
     ap.add_argument("--out", type=Path, default=ROOT / "out" / "bench" / "scenarios")
     ap.add_argument("--list", action="store_true", help="list the scenarios and exit")
     ap.add_argument("--render-only", action="store_true", help="render the sets, do not evaluate")
+    ap.add_argument("--rerender", action="store_true",
+                    help="render anew every chosen set whose stamp is not its scenario's (or is missing)")
+    ap.add_argument("--stamp", action="store_true",
+                    help="stamp chosen sets rendered before stamps existed, after checking truth.json "
+                         "and one re-rendered photo against the scenario; then exit")
     args = ap.parse_args()
+    if args.rerender and args.stamp:
+        ap.error("--rerender and --stamp: choose one")
     chosen = choose(args.only)
     if args.list:
         for s in chosen:
             print(f"{s.name:19} {s.style:7} scale {s.scale:<4} {s.summary}")
         return 0
+    if args.stamp:
+        return stamp_sets(chosen, args)
     rows = []
     for sc in chosen:
         scale = args.scale or sc.scale
         set_dir = args.out / f"{sc.name}_{scale:g}"
+        if args.rerender and (set_dir / "truth.json").exists():
+            try:
+                render(sc, scale, set_dir)
+            except StaleSet as exc:
+                print(f"{sc.name}: {exc}\n  → rendering it anew", flush=True)
+                clear(set_dir)
         if not (set_dir / "truth.json").exists():
             t0 = time.perf_counter()
             print(f"rendering {sc.name} at scale {scale:g} into {set_dir} ...", flush=True)
@@ -140,11 +185,20 @@ def main() -> int:
             print(f"\r  {sc.world.rig.stations * len(sc.world.rig.camera_heights_mm)} images in "
                   f"{time.perf_counter() - t0:.0f} s", flush=True)
         else:
-            render(sc, scale, set_dir)        # cached: only refreshes the product's files
+            try:
+                render(sc, scale, set_dir)    # cached: checks the stamp, refreshes the product's files
+            except StaleSet as exc:
+                print(f"{sc.name}: STALE: {exc}", flush=True)
+                rows.append((sc, scale, None, f"STALE (see above; --rerender): {str(exc)[:90]}…"))
+                continue
         if args.render_only:
             continue
         try:
-            r = evaluate(set_dir, layout=set_dir / "targets.toml", rig=set_dir / "rig.geometry.toml")
+            camera, _ = read_camera_file(set_dir / "camera.toml")      # as `photosoil reconstruct`
+            first = cv2.imread(str(min(set_dir.glob("img_*.png"))), cv2.IMREAD_UNCHANGED)
+            check_camera_size(camera, first.shape[1], first.shape[0], str(set_dir / "camera.toml"))
+            r = evaluate(set_dir, layout=set_dir / "targets.toml", rig=set_dir / "rig.geometry.toml",
+                         camera=camera)
             rows.append((sc, scale, r, None))
             print(f"{sc.name}: volume {r['volume_err_pct']:+.4f} %, membrane RMS "
                   f"{1000 * r.get('membrane_rms_mm', float('nan')):.1f} µm "

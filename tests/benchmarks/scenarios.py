@@ -40,34 +40,23 @@ from photosoil_lab.config import toml_value
 from recon.rig import CellNominal, RigGeometry, SpecimenNominal
 from recon.targets import (ArucoGrid, CellStickers, CharucoSheet, ControlPost, MarkerRing,
                            TargetLayout)
+from tests.fakes.world import SHEARED_SAND, Procedure
 from tests.fakes.world_config import (CellConfig, RigConfig, SpecimenConfig, WorldConfig)
 
-N_AIR, N_ACRYLIC, N_WATER = 1.000277, 1.491, 1.333
+N_AIR, N_ACRYLIC, N_WATER = 1.000277, 1.491, 1.333     # the simulated world's (truth)
 
-
-# ---- the test run before the photographs ---------------------------------------------------
-@dataclass(frozen=True)
-class Procedure:
-    """Ramp the cell to ``cell_kPa`` and wait ``settle_s``; then, if ``shear_mm`` > 0, shear at
-    ``rate_mm_per_min``; then shut drainage (nothing moves while the photographs are taken)."""
-
-    cell_kPa: float = 0.0
-    settle_s: float = 60.0
-    shear_mm: float = 0.0
-    rate_mm_per_min: float = 1.0
-
-    def run(self, world, clock) -> None:
-        world.set_pressure_target("cell", self.cell_kPa)
-        ramp_s = abs(self.cell_kPa) / world.config.devices.ramp_kPa_per_s
-        clock.advance(ramp_s + self.settle_s)
-        if self.shear_mm > 0:
-            world.set_platen_rate(self.rate_mm_per_min)
-            clock.advance(self.shear_mm / self.rate_mm_per_min * 60.0)
-            world.set_platen_rate(0.0)
-        world.set_valve_open(False)
-
-
-SHEARED_SAND = Procedure(cell_kPa=100.0, settle_s=40.0, shear_mm=6.0, rate_mm_per_min=1.0)
+# What a lab types into its rig file (``rig``) is not the world's truth but handbook and catalogue
+# values, to the digits they are quoted with:
+# - air 1.0003 (1.00027-1.00029 at 15-30 °C, sea level); PMMA 1.49 (datasheets: 1.49; the world's
+#   tubes are 1.491); water 1.333 (20 °C, sodium D line: the world's water is the same 1.333, so a
+#   water index off by its temperature or wavelength, ~±0.001, is not tested here);
+# - the cell's wall from the maker's catalogue (the product refines the outer surface from the
+#   stickers but keeps the rig file's wall);
+# - the tube's end heights measured with a rule to the nearest mm (the product uses them only to
+#   tell where a ray can cross the wall);
+# - the specimen's caliper size and the membrane's micrometer thickness: here still the world's
+#   own values (not judged as a tolerance either).
+LAB_N_AIR, LAB_N_ACRYLIC, LAB_N_WATER = 1.0003, 1.49, 1.333
 
 
 @dataclass(frozen=True)
@@ -92,6 +81,10 @@ STEEL_VOLUME_MM3 = 222_039.0                 # paper §5.4.1, "true" value measu
 STEEL_DIAMETER = 2 * INCH
 STEEL_HEIGHT = round(STEEL_VOLUME_MM3 / (math.pi * (STEEL_DIAMETER / 2) ** 2), 2)   # 109.55
 STEEL_CELL_MID_Z = 56.0
+STEEL_CELL_LENGTH = 8 * INCH
+STEEL_CELL_WALL_CATALOGUE_MM = round(0.24 * INCH, 4)   # 6.096: the 4" cell's catalogue wall
+# true tube ends −45.6 and 157.6 mm: what the lab measures with a rule
+STEEL_CELL_Z_RANGE_LAB = (-46.0, 158.0)
 
 
 def steel_world() -> WorldConfig:
@@ -134,22 +127,27 @@ def steel_layout(style: str) -> TargetLayout:
 
 
 def steel_rig() -> RigGeometry:
-    """What the lab knows: the cell's catalogue size, where it roughly stands, and the
-    cylinder's caliper size. No offsets, tilts or pressure expansion."""
-    half = 4 * INCH
+    """What the lab knows (see LAB_N_*): the 4" cell's catalogue OD and wall, its ends measured
+    to the mm, handbook indices, and the cylinder's caliper size. No offsets, tilts or pressure
+    expansion, and not the tube's true wall."""
     return RigGeometry(
-        cell=CellNominal(outer_radius_mm=2 * INCH, wall_mm=round(0.24 * INCH, 4), axis_xy_mm=(0.0, 0.0),
-                         z_range_mm=(round(STEEL_CELL_MID_Z - half, 2), round(STEEL_CELL_MID_Z + half, 2)),
-                         n_air=N_AIR, n_acrylic=N_ACRYLIC, n_water=N_WATER),
+        cell=CellNominal(outer_radius_mm=2 * INCH, wall_mm=STEEL_CELL_WALL_CATALOGUE_MM,
+                         axis_xy_mm=(0.0, 0.0), z_range_mm=STEEL_CELL_Z_RANGE_LAB,
+                         n_air=LAB_N_AIR, n_acrylic=LAB_N_ACRYLIC, n_water=LAB_N_WATER),
         specimen=SpecimenNominal(diameter_mm=STEEL_DIAMETER, height_mm=STEEL_HEIGHT, membrane_mm=0.0))
 
 
 # ---- the shipped 6.5" cell (the default world) -------------------------------------------------
+SAND_CELL_WALL_CATALOGUE_MM = round(0.38 * INCH, 4)    # 9.652: the 6.5" cell's catalogue wall
+
+
 def default_rig() -> RigGeometry:
-    """The nominal geometry of the default rig (as in config/rig.geometry.sim.toml)."""
-    return RigGeometry(cell=CellNominal(outer_radius_mm=82.55, wall_mm=9.65, axis_xy_mm=(0.0, 0.0),
-                                        z_range_mm=(-80.0, 225.0), n_air=N_AIR,
-                                        n_acrylic=N_ACRYLIC, n_water=N_WATER),
+    """What the lab knows of the 6.5" cell (see LAB_N_*): catalogue OD and wall, its ends to
+    the nearest 5 mm (true −80.4 and 224.4 mm), handbook indices; the specimen's nominal size.
+    (config/rig.geometry.sim.toml, for the default world, still has the world's 1.491 and 9.65.)"""
+    return RigGeometry(cell=CellNominal(outer_radius_mm=82.55, wall_mm=SAND_CELL_WALL_CATALOGUE_MM,
+                                        axis_xy_mm=(0.0, 0.0), z_range_mm=(-80.0, 225.0),
+                                        n_air=LAB_N_AIR, n_acrylic=LAB_N_ACRYLIC, n_water=LAB_N_WATER),
                        specimen=SpecimenNominal(diameter_mm=71.0, height_mm=137.0, membrane_mm=0.3))
 
 
@@ -297,23 +295,6 @@ def write_product_files(scenario: Scenario, set_dir: Path, camera=None) -> dict[
     return paths
 
 
-def render(scenario: Scenario, scale: float, out_dir: Path, progress=None) -> Path:
-    """Run the scenario's procedure in a fresh world and photograph it from every station into
-    ``out_dir`` (skipped when ``out_dir/truth.json`` exists); writes the product's files too."""
-    from tests.fakes.clock import SimClock
-    from tests.fakes.render import render_photo_set
-    from tests.fakes.world import World
-    out_dir = Path(out_dir)
-    clock = SimClock(speed=None)
-    world = World(config=scenario.world, layout=scenario.layout, clock=clock)
-    write_product_files(scenario, out_dir, world.camera_model().scaled(scale))
-    if (out_dir / "truth.json").exists():
-        return out_dir
-    scenario.procedure.run(world, clock)
-    render_photo_set(world, out_dir, scale=scale, progress=progress)
-    return out_dir
-
-
 def world_of(scenario: Scenario):
     """A fresh world for the scenario, after its procedure (for tests and checks)."""
     from tests.fakes.clock import SimClock
@@ -324,5 +305,5 @@ def world_of(scenario: Scenario):
     return world
 
 
-__all__ = ["Procedure", "Scenario", "SCENARIOS", "to_toml", "layout_toml", "write_product_files",
-           "render", "world_of"]
+__all__ = ["Procedure", "SHEARED_SAND", "Scenario", "SCENARIOS", "to_toml", "layout_toml",
+           "write_product_files", "world_of"]

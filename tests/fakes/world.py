@@ -260,9 +260,13 @@ def build_specimen(config: WorldConfig, axial_strain: float, volume_mm3: float,
     """The specimen's shape for a soil state: height from the axial strain, slip from the
     shear band, and a barrel whose amplitude makes the integrated soil volume equal ``volume_mm3``.
 
-    A rigid specimen (``config.soil == "rigid"``) has no barrel and no slip whatever the state:
-    its shape is the configured one (a plain cylinder unless ``prep_bulge_mm`` with e2/e3 give it
-    a machined imperfection) and its volume is that shape's integral; ``volume_mm3`` is unused."""
+    A rigid specimen (``config.soil == "rigid"``) gets no barrel: its shape is the configured
+    one (a plain cylinder unless ``prep_bulge_mm`` with e2/e3 give it a machined imperfection)
+    and its volume is that shape's integral; ``volume_mm3`` is unused. Its soil model
+    (``RigidSpecimen``) already keeps the axial strain and slip at 0, but the barrel solve is
+    not redundant: it would fit the shape to the model's π/4·D²·H and so cancel a machined
+    imperfection (the default specimen as "rigid": bulge −0.05 mm, radius 0.056 mm off); on the
+    plain steel cylinder it gives the same shape to 4e-15 mm."""
     sp = config.specimen
     R0, H0 = sp.diameter_mm / 2, sp.height_mm
     dip, az = np.deg2rad(sp.band_dip_deg), np.deg2rad(sp.band_azimuth_deg)
@@ -279,7 +283,7 @@ def build_specimen(config: WorldConfig, axial_strain: float, volume_mm3: float,
                 pedestal_height=sp.pedestal_height_mm, cap_radius=R0 + sp.membrane_mm,
                 cap_height=sp.cap_height_mm, ram_radius=sp.ram_radius_mm)
     if config.soil == "rigid":
-        return SpecimenGeometry(**{**base, "Hb": H0, "slip": 0.0})
+        return SpecimenGeometry(**base)
     # V(b) is exactly quadratic in the amplitude b = bulge + prep: solve V(b) = volume.
     vols = [SpecimenGeometry(**{**base, "bulge": b - sp.prep_bulge_mm}).soil_volume() for b in (-1.0, 0.0, 1.0)]
     c2 = 0.5 * (vols[2] + vols[0]) - vols[1]
@@ -304,18 +308,40 @@ def default_world(clock: SimClock | None = None, soil: str = "sand", layout: str
     return World(config=config, layout=layout, clock=clock)
 
 
+@dataclass(frozen=True)
+class Procedure:
+    """A test run before the photographs: ramp the cell to ``cell_kPa`` and wait ``settle_s``;
+    then, if ``shear_mm`` > 0, shear at ``rate_mm_per_min``; then shut drainage (nothing moves
+    while the photographs are taken)."""
+
+    cell_kPa: float = 0.0
+    settle_s: float = 60.0
+    shear_mm: float = 0.0
+    rate_mm_per_min: float = 1.0
+
+    def run(self, world: World, clock: SimClock) -> None:
+        world.set_pressure_target("cell", self.cell_kPa)
+        ramp_s = abs(self.cell_kPa) / world.config.devices.ramp_kPa_per_s
+        clock.advance(ramp_s + self.settle_s)
+        if self.shear_mm > 0:
+            world.set_platen_rate(self.rate_mm_per_min)
+            clock.advance(self.shear_mm / self.rate_mm_per_min * 60.0)
+            world.set_platen_rate(0.0)
+        world.set_valve_open(False)
+
+
+# the sand's standard run: 100 kPa, 40 s after the 20 s ramp, 6 mm at 1 mm/min, valve shut
+SHEARED_SAND = Procedure(cell_kPa=100.0, settle_s=40.0, shear_mm=6.0, rate_mm_per_min=1.0)
+
+
 def sheared_world(style: str | TargetLayout = "charuco", displacement_mm: float = 6.0,
                   cell_kPa: float = 100.0) -> World:
-    """The default sand specimen under ``cell_kPa``, sheared ``displacement_mm`` at 1 mm/min,
-    stopped, drainage shut: the state a photo step finds it in (its own manual clock)."""
+    """The default sand specimen after ``SHEARED_SAND`` (with ``cell_kPa`` and a shear of
+    ``displacement_mm``): the state a photo step finds it in (its own manual clock)."""
+    from dataclasses import replace
     clock = SimClock(speed=None)
     world = default_world(clock=clock, layout=style)
-    world.set_pressure_target("cell", cell_kPa)
-    clock.advance(60.0)
-    world.set_platen_rate(1.0)
-    clock.advance(displacement_mm * 60.0)
-    world.set_platen_rate(0.0)
-    world.set_valve_open(False)
+    replace(SHEARED_SAND, cell_kPa=float(cell_kPa), shear_mm=float(displacement_mm)).run(world, clock)
     return world
 
 
