@@ -79,6 +79,10 @@ def test_product_files_read_back_and_hold_only_nominal_geometry(name, tmp_path):
     assert rig == sc.rig
     assert rig.cell.axis_xy_mm == (0.0, 0.0)                  # the true offset is not known
     assert rig.cell.outer_radius_mm == sc.world.cell.outer_radius_mm   # catalogue size, no expansion
+    # the catalogue wall and handbook indices, not the world's tube (within tolerance of them)
+    assert 0.02 <= abs(rig.cell.wall_mm - sc.world.cell.wall_mm) <= 0.05
+    assert rig.cell.n_acrylic != sc.world.cell.n_acrylic and rig.cell.n_air != sc.world.cell.n_air
+    assert rig.cell.z_range_mm == tuple(float(round(z)) for z in rig.cell.z_range_mm)   # to the mm
 
 
 def test_unseen_layouts_differ_from_the_shipped_ones():

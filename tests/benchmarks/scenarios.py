@@ -9,8 +9,11 @@ Each ``Scenario`` holds two kinds of configuration, kept apart on purpose:
 - what a lab would write down and hand to the product: the target layout (``layout``: the
   design of what is stuck where, written as a ``targets.*.toml``) and the nominal rig geometry
   (``rig``: catalogue/caliper sizes of the cell and specimen, the cell axis *nominally* at the
-  origin; written as a ``rig.geometry.*.toml``). ``write_product_files`` writes those two files
-  (and the camera file) into a rendered set's folder; the product reads nothing else.
+  origin; handbook refractive indices; written as a ``rig.geometry.*.toml``). It is not the
+  world's truth: the world's cell walls are a few 0.01 mm off the catalogue's (see LAB_N_*).
+  ``write_product_files`` writes those two files (and the camera file) into a rendered set's
+  folder; the product reads nothing else. Rendering and the check that a cached set's photos
+  are the scenario's: scenario_sets.py.
 
 Scenarios (``SCENARIOS``):
 
@@ -50,8 +53,9 @@ N_AIR, N_ACRYLIC, N_WATER = 1.000277, 1.491, 1.333     # the simulated world's (
 # - air 1.0003 (1.00027-1.00029 at 15-30 °C, sea level); PMMA 1.49 (datasheets: 1.49; the world's
 #   tubes are 1.491); water 1.333 (20 °C, sodium D line: the world's water is the same 1.333, so a
 #   water index off by its temperature or wavelength, ~±0.001, is not tested here);
-# - the cell's wall from the maker's catalogue (the product refines the outer surface from the
-#   stickers but keeps the rig file's wall);
+# - the cell's wall from the maker's catalogue, while the world's tube is within its tolerance, a
+#   few 0.01 mm off (``*_WALL_MM`` below), which the product cannot know (it refines the outer
+#   surface from the stickers but keeps the rig file's wall);
 # - the tube's end heights measured with a rule to the nearest mm (the product uses them only to
 #   tell where a ray can cross the wall);
 # - the specimen's caliper size and the membrane's micrometer thickness: here still the world's
@@ -83,6 +87,7 @@ STEEL_HEIGHT = round(STEEL_VOLUME_MM3 / (math.pi * (STEEL_DIAMETER / 2) ** 2), 2
 STEEL_CELL_MID_Z = 56.0
 STEEL_CELL_LENGTH = 8 * INCH
 STEEL_CELL_WALL_CATALOGUE_MM = round(0.24 * INCH, 4)   # 6.096: the 4" cell's catalogue wall
+STEEL_CELL_WALL_MM = 6.12                              # the world's tube: +0.024 mm (0.4 %)
 # true tube ends −45.6 and 157.6 mm: what the lab measures with a rule
 STEEL_CELL_Z_RANGE_LAB = (-46.0, 158.0)
 
@@ -96,7 +101,7 @@ def steel_world() -> WorldConfig:
             e2=0.0, e3=0.0, prep_bulge_mm=0.0,                    # machined: a true cylinder
             pedestal_height_mm=60.0, cap_height_mm=20.0, ram_radius_mm=10.0),
         cell=CellConfig(
-            outer_radius_mm=2 * INCH, wall_mm=0.24 * INCH, height_mm=8 * INCH,
+            outer_radius_mm=2 * INCH, wall_mm=STEEL_CELL_WALL_MM, height_mm=STEEL_CELL_LENGTH,
             mid_z_mm=STEEL_CELL_MID_Z, offset_mm=(-0.5, 0.35), tilt_deg=(0.25, -0.3),
             A0=-0.0007, B0=0.0076,                 # paper Table 4 at 0 kPa: not a true cylinder
             expansion_mm_per_kPa=0.3 / 600.0,      # ~0.3 mm at 600 kPa (paper Fig. 14)
@@ -139,6 +144,8 @@ def steel_rig() -> RigGeometry:
 
 # ---- the shipped 6.5" cell (the default world) -------------------------------------------------
 SAND_CELL_WALL_CATALOGUE_MM = round(0.38 * INCH, 4)    # 9.652: the 6.5" cell's catalogue wall
+# the scenarios' tube: −0.032 mm (0.3 %); the default world's 9.65 is the catalogue value to 2 µm
+SAND_CELL_WALL_MM = 9.62
 
 
 def default_rig() -> RigGeometry:
@@ -157,7 +164,8 @@ ECC_RELATIVE = (2.83, -2.83)              # specimen axis vs cell axis at the pe
 
 def eccentric_world() -> WorldConfig:
     base = WorldConfig()
-    cell = replace(base.cell, offset_mm=ECC_CELL_OFFSET, tilt_deg=(0.35, -0.35))    # 0.49°
+    cell = replace(base.cell, offset_mm=ECC_CELL_OFFSET, tilt_deg=(0.35, -0.35),    # 0.49°
+                   wall_mm=SAND_CELL_WALL_MM)
     # the cell axis at global z = 0 (its origin sits at mid_z on a tilted axis)
     from tests.fakes.world import rotation_xy
     axis = rotation_xy(cell.tilt_deg)[:, 2]
@@ -210,8 +218,9 @@ def unseen_charuco_layout() -> TargetLayout:
 
 def unseen_world(stations: int, heights: tuple[float, ...], seed: int) -> WorldConfig:
     base = WorldConfig()
-    return replace(base, rig=replace(base.rig, stations=stations, camera_heights_mm=heights,
-                                     azimuth0_deg=7.0, seed=seed))
+    return replace(base, cell=replace(base.cell, wall_mm=SAND_CELL_WALL_MM),
+                   rig=replace(base.rig, stations=stations, camera_heights_mm=heights,
+                               azimuth0_deg=7.0, seed=seed))
 
 
 def _build() -> dict[str, Scenario]:
