@@ -176,7 +176,7 @@ def main() -> int:
             try:
                 render(sc, scale, set_dir)
             except StaleSet as exc:
-                print(f"{sc.name}: {exc}\n  → rendering it anew", flush=True)
+                print(f"{sc.name}: {exc.short.split(';')[0]}: rendering it anew", flush=True)
                 clear(set_dir)
         if not (set_dir / "truth.json").exists():
             t0 = time.perf_counter()
@@ -189,7 +189,7 @@ def main() -> int:
                 render(sc, scale, set_dir)    # cached: checks the stamp, refreshes the product's files
             except StaleSet as exc:
                 print(f"{sc.name}: STALE: {exc}", flush=True)
-                rows.append((sc, scale, None, f"STALE (see above; --rerender): {str(exc)[:90]}…"))
+                rows.append((sc, scale, None, f"STALE: {exc.short}"))
                 continue
         if args.render_only:
             continue

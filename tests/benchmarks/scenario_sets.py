@@ -33,7 +33,12 @@ RENDERED_FILES = ("truth.json", STAMP, "targets.toml", "rig.geometry.toml", "cam
 
 
 class StaleSet(RuntimeError):
-    """A cached set whose photos were not (or not provably) rendered from the scenario."""
+    """A cached set whose photos were not (or not provably) rendered from the scenario;
+    ``short``: the reason in a few words (for a table row)."""
+
+    def __init__(self, message: str, short: str = "") -> None:
+        super().__init__(message)
+        self.short = short or message
 
 
 def pixel_config(scenario, scale: float) -> dict:
@@ -72,14 +77,16 @@ def check_stamp(scenario, scale: float, set_dir: Path) -> None:
             f"are scenario {scenario.name} as it is now. Check and stamp it: "
             f"tests/benchmarks/bench_scenarios.py --only {scenario.name} --scale {scale:g} --stamp "
             f"(compares truth.json with the scenario and re-renders one photo); or "
-            + _rerender_hint(scenario, scale, set_dir))
+            + _rerender_hint(scenario, scale, set_dir), "not stamped (--stamp or --rerender)")
     stamp = json.loads(path.read_text())
     now = pixel_config(scenario, scale)
     if stamp.get("sha256") != pixel_hash(now):
         diff = _differences(stamp.get("config", {}), json.loads(json.dumps(now)))
         shown = "; ".join(diff[:6]) + (f"; … ({len(diff)} in all)" if len(diff) > 6 else "")
         raise StaleSet(f"{set_dir}: its photos were rendered from another configuration of scenario "
-                       f"{scenario.name} ({shown or 'hash differs'}); " + _rerender_hint(scenario, scale, set_dir))
+                       f"{scenario.name} ({shown or 'hash differs'}); " + _rerender_hint(scenario, scale, set_dir),
+                       f"rendered from another config ({diff[0] if diff else 'hash differs'}"
+                       f"{f', +{len(diff) - 1}' if len(diff) > 1 else ''}; --rerender)")
 
 
 def write_stamp(scenario, scale: float, set_dir: Path, how: str) -> Path:
