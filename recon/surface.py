@@ -17,7 +17,13 @@ volume (measured in tests/test_recon_surface.py).
 Shear bands: a band narrower than the rows' spacing (the simulated sand: 4 mm wide, rows 9–12
 mm apart) cannot be resolved by a smooth surface; at 0.6 mm slip that limits the volume to
 ~±0.007 % from exact points. Given the band's plane (``shear_band``: e.g. from local strains),
-a smooth step of the horizontal slip is added and the error drops to ~0.004 %.
+a smooth step of the horizontal slip is added and the error drops to ~0.004 %. On a sheet of
+10.2 mm squares (the unseen ChArUco scenario, rows 10.2 mm apart) the band costs −0.027 % from
+exact chessboard corners and −0.032 % with the 15 corners next to the band that its photos never
+show left out (jackknife σ 0.015 / 0.011 %): no Fourier order (3–10), knot count or smoothing
+brings that inside 0.02 % without moving the other sets; the band's plane brings it to −0.005 /
+−0.006 %. The sheet's own marker corners as extra points give −0.008 / −0.011 % from exact
+points but +0.032 % from reconstructed ones (their errors; the fit is unweighted).
 
 The parts: ``recon.specimen_geometry`` (marker centres moved onto the surface, end faces from
 the platen rings, the axis), ``recon.membrane_layout`` (the targets' places on the unstretched

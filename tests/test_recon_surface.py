@@ -370,3 +370,29 @@ def test_marker_corners_without_centres_give_the_same_volumes():
     assert without.soil_volume_mm3 == pytest.approx(with_c.soil_volume_mm3, rel=1e-9)
     assert without.faceted_volume_mm3 == pytest.approx(with_c.faceted_volume_mm3, rel=1e-9)
     assert -0.06 < without.faceted_volume_mm3 / V - 1 < -0.005
+
+
+# corners of the unseen ChArUco sheet (22 × 12 squares of 10.22 mm) next to the shear band that
+# its half-resolution photos never showed (they kink across the band)
+UNSEEN_BAND_GAP = [50, 55, 70, 77, 90, 99, 110, 120, 130, 150, 170, 186, 191, 207, 208]
+
+
+def test_a_gap_at_the_band_of_an_unseen_sheet_is_bridged_by_the_band_model():
+    """Rows 10.2 mm apart: a smooth surface reads −0.027 % from every exact corner and −0.032 %
+    without the 15 (no Fourier order, knot count or smoothing mends that: the band is not
+    resolved); with the band's plane given (here the truth's) the slip step bridges the gap."""
+    import sys
+    sys.path.insert(0, str(Path(__file__).resolve().parent / "benchmarks"))
+    from scenarios import SCENARIOS, world_of
+    sc = SCENARIOS["unseen_charuco6x6"]
+    w = world_of(sc)
+    truth, V = _world_points_and_volume(w)
+    pts = _without(world_points(truth), [f"corner:{i}" for i in UNSEEN_BAND_GAP])
+    spec = w.specimen_geometry()
+    band = (spec.to_global(spec.band_point[None])[0], spec.R @ spec.band_normal, spec.band_width)
+    _, smooth = fit_surface(pts, sc.layout, sc.rig.specimen, jackknife_folds=0)
+    _, banded = fit_surface(pts, sc.layout, sc.rig.specimen, shear_band=band, jackknife_folds=0)
+    print(f"\nunseen sheet, 15 corners at the band missing: smooth {100 * (smooth.soil_volume_mm3 / V - 1):+.4f} %, "
+          f"band modelled {100 * (banded.soil_volume_mm3 / V - 1):+.4f} %")
+    assert abs(banded.soil_volume_mm3 / V - 1) < 1e-4
+    assert abs(banded.soil_volume_mm3 / V - 1) < abs(smooth.soil_volume_mm3 / V - 1) / 3
