@@ -23,6 +23,7 @@ Truth is read by this script only.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import shutil
@@ -42,6 +43,25 @@ from scipy.stats import chi2  # noqa: E402
 GROUPS = {"membrane": ("membrane",), "rings": ("pedestal", "cap")}
 
 
+def product_stamp(style: str) -> str:
+    """Hash of what decides a reconstruction here: recon/*.py and the two shipped configs. A cached
+    repeat with another stamp is redone, so that K repeats never mix versions of the product."""
+    h = hashlib.sha1()
+    for f in sorted((ROOT / "recon").glob("*.py")) + [ROOT / "config" / f"targets.{style}.toml",
+                                                      ROOT / "config" / "rig.geometry.sim.toml"]:
+        h.update(f.name.encode() + f.read_bytes())
+    return h.hexdigest()[:12]
+
+
+def world_stamp(world, scale: float) -> str:
+    """Hash of the rendered geometry (the truth of a set at ``scale``) and the exposure settings:
+    cached reflectances with another stamp are re-rendered."""
+    from tests.fakes.truth import photo_set_truth
+    t = photo_set_truth(world, [], scale)
+    key = json.dumps([t["camera"], t["cell"], t["targets"], t["soil_volume_mm3"], repr(world.config.render)])
+    return hashlib.sha1(key.encode()).hexdigest()[:12]
+
+
 def noise_seed(base_seed: int, repeat: int) -> int:
     """Sensor-noise seed of one view in repeat ``repeat``; repeat 0 keeps the photo set's own."""
     return base_seed if repeat == 0 else zlib.crc32(f"{base_seed}:repeat:{repeat}".encode())
@@ -56,7 +76,12 @@ def reflectances(style: str, scale: float, cache: Path, displacement_mm: float =
     world = sheared_world(style, displacement_mm)
     rc = world.config.render
     camera = world.camera_model().scaled(scale)
+    stamp, stamp_file = world_stamp(world, scale), cache / "refl" / "stamp.txt"
+    if stamp_file.exists() and stamp_file.read_text() != stamp:
+        print(f"  {style}: the world has changed since its reflectances were cached: re-rendering")
+        shutil.rmtree(cache, ignore_errors=True)
     (cache / "refl").mkdir(parents=True, exist_ok=True)
+    stamp_file.write_text(stamp)
     scene, views, images = None, [], []
     t0 = time.perf_counter()
     for n, st in enumerate(world.stations):
@@ -247,17 +272,20 @@ def main() -> int:
           "(reported σ vs observed scatter; within a factor of 2 is issue 3's requirement)")
     for style in args.styles.split(","):
         cache = args.out / f"{style}_{args.scale}"
+        stamp = product_stamp(style)
         paths = [cache / f"run_{k:02d}.json" for k in range(K)]
-        if not all(p.exists() for p in paths + [cache / "truth.json"]):
-            world, views = reflectances(style, args.scale, cache)
+        cached = [json.loads(p.read_text()) if p.exists() else None for p in paths]
+        cached = [c if c is not None and c.get("product_stamp") == stamp else None for c in cached]
+        world, views = reflectances(style, args.scale, cache)   # the world's stamp checked
         truth = json.loads((cache / "truth.json").read_text())
         runs = []
         for k, path in enumerate(paths):
-            if path.exists():
-                runs.append(json.loads(path.read_text()))
+            if cached[k] is not None and path.exists():
+                runs.append(cached[k])
                 continue
             t0 = time.perf_counter()
             r = reconstruct_repeat(world, views, k, cache / "work", truth)
+            r["product_stamp"] = stamp
             path.write_text(json.dumps(r))
             runs.append(r)
             err_pct = 100 * (r["volume_mm3"] / truth["soil_volume_mm3"] - 1)
@@ -273,13 +301,19 @@ def main() -> int:
         print(f"  ring check factor on marker corners' σ (applied when > 1): {min(f):.2f}–{max(f):.2f}")
         if n_any > len(table):
             print(f"  ({n_any - len(table)} of {n_any} points were not resolved in every repeat: left out)")
+        if product_stamp(style) != stamp:
+            print(f"  WARNING: recon/ or the configs changed during the run: rerun ({style})")
         results["styles"][style] = {
-            "volume": vol, "groups": groups, "points_not_in_every_repeat": n_any - len(table),
+            "product_stamp": stamp, "volume": vol, "groups": groups, "points_not_in_every_repeat": n_any - len(table),
             "marker_sigma_factor": [r["marker_sigma_factor"] for r in runs],
             "bundle_rms_px": [r["bundle_rms_px"] for r in runs],
             "warnings": sorted({w for r in runs for w in r["warnings"]}), "points": table}
-    path = args.out / "results.json"   # one entry per scale: a run at another scale keeps this one's
+    # one entry per scale and style: a run of another scale or style keeps the ones saved before
+    path = args.out / "results.json"
     saved = json.loads(path.read_text()) if path.exists() else {}
+    entry = saved.get(f"scale_{args.scale}", {})
+    if entry.get("repeats") == K:
+        results["styles"] = {**entry["styles"], **results["styles"]}
     saved[f"scale_{args.scale}"] = results
     path.write_text(json.dumps(saved, indent=1))
     print(f"\nresults: {path} [scale_{args.scale}]")
