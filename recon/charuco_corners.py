@@ -10,6 +10,13 @@ counted in ``CornerStats``, when its two markers disagree about it, its neighbou
 foreshortened for the edge windows (near the silhouette), an edge fit fails (occlusion), or one
 half-edge fitted on its own misses the corner (a step in the sheet right next to it).
 
+Next to a shear band the markers round a corner are often lost (their edges bend) and the long
+edge windows straddle the band. A corner not kept so is tried again: predicted from the already
+measured X-corners round it (a local homography of ≥ 5 of its 8 neighbours) where they are
+there, else from its markers, and refined with edge windows reaching only ``SHORT_REACH`` and
+``SHORTER_REACH`` of a square; kept only where both pass every test above and agree within
+``REACH_AGREE_PX`` (an edge that bends within the reach moves the two crossings apart).
+
 Board mm: x right, y down (OpenCV ``CharucoBoard``); pixels: OpenCV's.
 """
 from __future__ import annotations
@@ -27,6 +34,10 @@ XC_NARROW_PX = 4.0           # X-corners with less white margin (px) get 1-px wi
 FOLD_F = 10.0                # F statistic above which an X-corner's edge is fitted as folded
 STEP_SIGMAS, STEP_MIN_PX = 5.0, 0.05   # a half-edge missing its X-corner by more is a step
 REACH = 0.65                 # X-corner edges are sampled out to this fraction of a square
+SHORT_REACH, SHORTER_REACH = 0.3, 0.2   # the retry's two reaches (fractions of a square)
+REACH_AGREE_PX = 0.03        # the retry's two crossings must agree within this (px)
+NEIGHBOURS_MIN = 5           # measured neighbours (of 8) for a prediction from X-corners
+RETRY_ROUNDS = 3             # the retry is repeated while it finds corners (new neighbours)
 
 
 @dataclass(frozen=True)
@@ -40,6 +51,7 @@ class BoardGeometry:
     dark_sign: np.ndarray       # (Nc, 2, 2) [edge x|y, half −|+]: side (±1 along the other axis)
     square_mm: float            #   of the black square next to that half-edge
     marker_size_mm: float
+    neighbours: np.ndarray      # (Nc, 8) ids of the corners one square away (incl. diagonally), −1
 
 
 def board_geometry(layout: TargetLayout) -> BoardGeometry:
@@ -68,14 +80,25 @@ def board_geometry(layout: TargetLayout) -> BoardGeometry:
             mid = corners_mm + sign * 0.5 * s * along
             white_plus = has_marker(mid + 0.5 * s * other)
             dark[:, e, h] = np.where(white_plus, -1.0, 1.0)
-    return BoardGeometry(marker_ids, marker_mm, corners_mm, diagonal, dark, s, float(cs.marker_mm))
+    dc = np.linalg.norm(corners_mm[:, None] - corners_mm[None], axis=2)
+    near8 = (dc > 0.5 * s) & (dc < 1.5 * s)
+    neighbours = np.full((len(corners_mm), 8), -1)
+    for k, row in enumerate(near8):
+        nb = np.nonzero(row)[0]
+        neighbours[k, :len(nb)] = nb
+    return BoardGeometry(marker_ids, marker_mm, corners_mm, diagonal, dark, s, float(cs.marker_mm),
+                         neighbours)
 
 
-def _homographies(src, dst):
-    """Batched DLT homographies src → dst: (K, P, 2) each, P ≥ 4, Hartley-normalised."""
+def _homographies(src, dst, w=None):
+    """Batched DLT homographies src → dst: (K, P, 2) each, P ≥ 4, Hartley-normalised; w (K, P)
+    0/1 leaves points out (their coordinates must still be finite)."""
+    w = np.ones(src.shape[:2]) if w is None else np.asarray(w, float)
+    wn = w / np.maximum(w.sum(1, keepdims=True), 1e-12)
+
     def norm(x):
-        m = x.mean(1, keepdims=True)
-        s = np.sqrt(2.0) / np.maximum(np.linalg.norm(x - m, axis=2).mean(1), 1e-12)
+        m = (x * wn[..., None]).sum(1, keepdims=True)
+        s = np.sqrt(2.0) / np.maximum((np.linalg.norm(x - m, axis=2) * wn).sum(1), 1e-12)
         T = np.zeros((len(x), 3, 3))
         T[:, 0, 0] = T[:, 1, 1] = s
         T[:, :2, 2] = -s[:, None] * m[:, 0]
@@ -90,7 +113,7 @@ def _homographies(src, dst):
     u, v = xd[..., 0], xd[..., 1]
     r1 = np.stack([X, Y, one, zero, zero, zero, -u * X, -u * Y, -u], -1)
     r2 = np.stack([zero, zero, zero, X, Y, one, -v * X, -v * Y, -v], -1)
-    A = np.concatenate([r1, r2], 1)
+    A = np.concatenate([r1, r2], 1) * np.concatenate([w, w], 1)[..., None]
     h = np.linalg.svd(A)[2][:, -1].reshape(K, 3, 3)
     Hm = np.linalg.inv(Td) @ h @ Ts
     return Hm / Hm[:, 2:3, 2:3]
@@ -113,7 +136,8 @@ def _jacobian(Hm, x):
 
 @dataclass(frozen=True)
 class CornerStats:
-    """What happened to the board corners of one image."""
+    """What happened to the board corners of one image (the drop counts are of corners lost for
+    good: a corner the retry recovers counts as ``retried`` only)."""
 
     predicted: int        # corners with at least one of their two diagonal markers detected
     unreliable: int       # dropped: the local prediction is not trustworthy
@@ -121,12 +145,14 @@ class CornerStats:
     stepped: int = 0      # dropped: an edge steps right next to the corner (shear band)
     folded: int = 0       # kept, with an edge folded at the corner
     single: int = 0       # kept, predicted from one marker (the other not detected)
+    retried: int = 0      # kept by the short-reach retry (next to a shear band)
 
 
-def refine_charuco_corners(img: np.ndarray, board: BoardGeometry, markers: dict[int, np.ndarray]):
-    """Board corner ids and sub-pixel points from the refined corners of the membrane markers.
+def _marker_predictions(board: BoardGeometry, markers: dict[int, np.ndarray]):
+    """Corners next to a detected marker, with the local homography (board mm → px) of their
+    two diagonal markers (or the one seen), and whether that prediction can be trusted.
 
-    Returns (ids (K,), points (K, 2), CornerStats)."""
+    Returns (cand (K,), H (K, 3, 3), pair (K,), agree (K,))."""
     index = {int(i): k for k, i in enumerate(board.marker_ids)}
     have = np.zeros(len(board.marker_ids), bool)
     det = np.full((len(board.marker_ids), 4, 2), np.nan)
@@ -138,7 +164,7 @@ def refine_charuco_corners(img: np.ndarray, board: BoardGeometry, markers: dict[
     n_have = have[board.diagonal].sum(1)
     cand = np.nonzero(n_have > 0)[0]
     if len(cand) == 0:
-        return np.zeros(0, int), np.zeros((0, 2)), CornerStats(0, 0, 0)
+        return cand, np.zeros((0, 3, 3)), np.zeros(0, bool), np.zeros(0, bool)
     cmm = board.corners_mm[cand]
     ia, ib = board.diagonal[cand, 0], board.diagonal[cand, 1]
     # each marker alone, and (where both are seen) the pair, predict the corner
@@ -150,29 +176,135 @@ def refine_charuco_corners(img: np.ndarray, board: BoardGeometry, markers: dict[
         src = np.concatenate([board.marker_mm[ia[pair]], board.marker_mm[ib[pair]]], 1)
         Hm[pair] = _homographies(src, np.concatenate([det[ia[pair]], det[ib[pair]]], 1))
     p0 = _apply(Hm, cmm)
-    J = _jacobian(Hm, cmm)
-    sv = np.linalg.svd(J, compute_uv=False)            # px per mm, (K, 2) descending
+    sv = np.linalg.svd(_jacobian(Hm, cmm), compute_uv=False)
     pa, pb = _apply(Ha, cmm), _apply(Hb, cmm)
     disagree = np.where(pair, np.maximum(np.linalg.norm(pa - p0, axis=1),
                                          np.linalg.norm(pb - p0, axis=1)), 0.0)
+    return cand, Hm, pair, disagree <= 0.15 * board.square_mm * sv[:, 1]
+
+
+def _neighbour_predictions(board: BoardGeometry, found_ids, found_pts, todo):
+    """Homographies (board mm → px) of the measured X-corners round each corner of ``todo``
+    where ≥ NEIGHBOURS_MIN of its 8 neighbours were measured and fit one within 0.15 of a
+    square. Returns (which of todo (T,), H (T, 3, 3))."""
+    pos = np.full((len(board.corners_mm) + 1, 2), np.nan)      # row −1: no neighbour
+    pos[found_ids] = found_pts
+    nb = board.neighbours[todo]
+    w = np.isfinite(pos[nb]).all(2)
+    use = w.sum(1) >= NEIGHBOURS_MIN
+    H = np.zeros((len(todo), 3, 3))
+    if use.any():
+        src = board.corners_mm[np.where(w, nb, 0)[use]]
+        dst = np.where(w[use][..., None], pos[nb[use]], 0.0)
+        Hn = _homographies(src, dst, w[use])
+        res = np.where(w[use], np.linalg.norm(_apply(Hn, src) - dst, axis=2), 0.0).max(1)
+        sv = np.linalg.svd(_jacobian(Hn, board.corners_mm[todo[use]]), compute_uv=False)
+        fit = res <= 0.15 * board.square_mm * sv[:, 1]
+        H[use] = Hn
+        use[use] = fit
+    return use, H
+
+
+def refine_charuco_corners(img: np.ndarray, board: BoardGeometry, markers: dict[int, np.ndarray]):
+    """Board corner ids and sub-pixel points from the refined corners of the membrane markers.
+
+    Returns (ids (K,), points (K, 2), CornerStats)."""
+    cand, Hm, pair, agree = _marker_predictions(board, markers)
+    if len(cand) == 0:
+        return np.zeros(0, int), np.zeros((0, 2)), CornerStats(0, 0, 0)
+    r1 = _refine(img, board, cand, Hm, REACH, agree)
+    keep = r1.fine
+    slot = np.full(len(board.corners_mm), -1)
+    slot[cand] = np.arange(len(cand))
+    ids, pts = list(cand[keep]), list(r1.p[keep])
+    tried = np.zeros(len(board.corners_mm), int)         # measured neighbours at the last try
+    for _ in range(RETRY_ROUNDS):
+        # every corner not kept that its measured neighbours (more of them than at its last
+        # try) or, at first, its trusted markers predict
+        done = np.zeros(len(board.corners_mm) + 1, bool)
+        done[ids] = True
+        n_nb = done[board.neighbours].sum(1)
+        first = np.zeros(len(board.corners_mm), bool)
+        first[cand[agree]] = tried[cand[agree]] == 0
+        todo = np.nonzero(~done[:-1] & ((n_nb > tried) | first))[0]
+        by_nb, Hn = _neighbour_predictions(board, np.array(ids, int), np.array(pts), todo)
+        j = slot[todo]
+        by_mk = ~by_nb & (j >= 0) & first[todo]
+        Hn[by_mk] = Hm[j[by_mk]]
+        tried[todo] = np.maximum(n_nb[todo], 1)
+        todo, Hn = todo[by_nb | by_mk], Hn[by_nb | by_mk]
+        if len(todo) == 0:
+            break
+        back, p = _retry(img, board, todo, Hn, r1.rms_median)
+        if not back.any():
+            break
+        ids += list(todo[back])
+        pts += list(p[back])
+    ids, pts = np.array(ids, int), np.array(pts).reshape(-1, 2)
+    lost = np.ones(len(cand), bool)
+    lost[slot[ids[slot[ids] >= 0]]] = False
+    stats = CornerStats(len(cand), int((lost & ~r1.reliable).sum()),
+                        int((lost & r1.reliable & ~r1.fine_fit).sum()),
+                        int((lost & r1.stepped).sum()), int((r1.folded & keep).sum()),
+                        int((keep & ~pair).sum()), int(len(ids) - keep.sum()))
+    order = np.argsort(ids, kind="stable")
+    return ids[order], pts[order], stats
+
+
+def _retry(img, board, cand, Hm, rms_median):
+    """Short-reach refinement: one pass to move each prediction onto the crossing found, then
+    the two reaches from there, kept where both pass and agree. Returns (kept (K,), points)."""
+    ok = np.ones(len(cand), bool)
+    r0 = _refine(img, board, cand, Hm, SHORT_REACH, ok, rms_median)
+    shift = np.where(r0.near[:, None], r0.p - _apply(Hm, board.corners_mm[cand]), 0.0)
+    T = np.tile(np.eye(3), (len(cand), 1, 1))
+    T[:, :2, 2] = shift
+    Hs = T @ Hm
+    a = _refine(img, board, cand, Hs, SHORT_REACH, ok, rms_median)
+    b = _refine(img, board, cand, Hs, SHORTER_REACH, ok, rms_median)
+    return a.fine & b.fine & (np.linalg.norm(a.p - b.p, axis=1) <= REACH_AGREE_PX), a.p
+
+
+@dataclass(frozen=True)
+class _Refined:
+    p: np.ndarray           # (K, 2) crossings (NaN where not reliable)
+    reliable: np.ndarray    # (K,) the prediction passed the foreshortening tests
+    fine_fit: np.ndarray    # (K,) the edge fits and the crossing passed
+    stepped: np.ndarray     # (K,) dropped: a half-edge misses the crossing
+    fine: np.ndarray        # (K,) kept
+    folded: np.ndarray      # (K,) an edge fitted as folded
+    near: np.ndarray        # (K,) a crossing was found near enough the prediction
+    rms_median: float       # median rms of the good edge fits (px; NaN if none)
+
+
+def _refine(img, board: BoardGeometry, cand, Hm, reach: float, agree, rms_median=None):
+    """The crossings of the two chessboard edges at corners ``cand``, predicted by homographies
+    Hm (board mm → px), edges sampled out to ``reach`` of a square. ``agree``: the prediction's
+    own consistency test; ``rms_median``: the edge-roughness reference (default: these edges')."""
+    K0 = len(cand)
+    cmm = board.corners_mm[cand]
+    p0 = _apply(Hm, cmm)
+    J = _jacobian(Hm, cmm)
+    sv = np.linalg.svd(J, compute_uv=False)            # px per mm, (K, 2) descending
     s, mk = board.square_mm, board.marker_size_mm
     margin_px = 0.5 * (s - mk) * sv[:, 1]
     # one-pixel windows only where the corner is seen nearly square-on (low resolution)
     narrow = margin_px < XC_NARROW_PX
     reliable = ((margin_px >= HW_MIN + 2.0)
                 & (sv[:, 1] >= np.where(narrow, 0.75, 0.25) * sv[:, 0])
-                & (disagree <= 0.15 * s * sv[:, 1]) & np.isfinite(p0).all(1))
-    n_unreliable = int((~reliable).sum())
-    cand, Hm, p0, J, sv, margin_px = (x[reliable] for x in (cand, Hm, p0, J, sv, margin_px))
-    cmm = board.corners_mm[cand]
-    pair = pair[reliable]
-    K = len(cand)
-    if K == 0:
-        return np.zeros(0, int), np.zeros((0, 2)), CornerStats(len(reliable), n_unreliable, 0)
+                & agree & np.isfinite(p0).all(1))
+    out_p = np.full((K0, 2), np.nan)
+    flags = [np.zeros(K0, bool) for _ in range(5)]
+    if not reliable.any():
+        return _Refined(out_p, reliable, *flags, np.nan)
+    idx = np.nonzero(reliable)[0]
+    Hm, p0, J, sv, margin_px = (x[reliable] for x in (Hm, p0, J, sv, margin_px))
+    cmm = cmm[reliable]
+    K = len(idx)
     hw = np.clip(np.floor(margin_px - 2.0), HW_MIN, HW_MAX).astype(np.int64)
     e_axes = np.eye(2)
     # half-edges: index (k, e, h) → k*4 + e*2 + h, from the corner outwards
-    ends = cmm[:, None, None, :] + (np.array([-1.0, 1.0])[None, None, :, None] * REACH * s
+    ends = cmm[:, None, None, :] + (np.array([-1.0, 1.0])[None, None, :, None] * reach * s
                                     * e_axes[None, :, None, :])
     b = _apply(Hm, ends).reshape(-1, 2)
     a = np.repeat(p0, 4, 0)
@@ -186,7 +318,7 @@ def refine_charuco_corners(img: np.ndarray, board: BoardGeometry, markers: dict[
                                          max_samples=24)
     # the dark square's side of each half-edge, in pixels
     other = e_axes[::-1]                                  # edge x → other axis y, and vice versa
-    dark_mm = board.dark_sign[cand][..., None] * other[None, :, None, :]   # (K, 2, 2, 2)
+    dark_mm = board.dark_sign[cand[idx]][..., None] * other[None, :, None, :]   # (K, 2, 2, 2)
     dark_px = np.einsum("kij,kehj->kehi", J, dark_mm).reshape(-1, 2)
     ac = np.where(horiz, 1, 0)
     dark_high = dark_px[seg, ac] > 0
@@ -215,12 +347,15 @@ def refine_charuco_corners(img: np.ndarray, board: BoardGeometry, markers: dict[
                                          smooth.scale, smooth.split, smooth.coef))))
     good = good_s | good_k
     rms = np.where(use_k, rms_k, rms_s)
-    good = reject_rough(good, rms)
+    if rms_median is None:
+        rms_median = float(np.median(rms[good])) if good.any() else np.nan
+    good = reject_rough(good, rms, rms_median)
     p = intersect(q, curves.take(slice(0, None, 2)), curves.take(slice(1, None, 2)))
     half_cnt = np.bincount(seg[ok], None, 4 * K).reshape(K, 2, 2)
     fine = good[0::2] & good[1::2] & (half_cnt >= 3).all((1, 2)) & np.isfinite(p).all(1)
-    fine &= np.linalg.norm(p - p0, axis=1) <= np.maximum(2.0, 0.1 * s * sv[:, 1])
-    n_failed = int((~fine).sum())
+    near = np.linalg.norm(p - p0, axis=1) <= np.maximum(2.0, 0.1 * s * sv[:, 1])
+    fine &= near
+    fine_fit = fine.copy()
     # each half-edge on its own must pass through the corner: a step in an edge right next to
     # the corner (a shear band) is invisible to the whole-edge fits above
     ht, hn, hl = frame(a, b)
@@ -234,6 +369,8 @@ def refine_charuco_corners(img: np.ndarray, board: BoardGeometry, markers: dict[
     off = (np.abs(f_h) > np.maximum(STEP_SIGMAS * sd_h, STEP_MIN_PX)) & good_h
     stepped = off.reshape(K, 4).any(1) & fine
     fine &= ~stepped
-    stats = CornerStats(len(reliable), n_unreliable, n_failed, int(stepped.sum()),
-                        int((use_k.reshape(K, 2).any(1) & fine).sum()), int((fine & ~pair).sum()))
-    return cand[fine].astype(int), p[fine], stats
+    folded = use_k.reshape(K, 2).any(1)
+    for f, x in zip(flags, (fine_fit, stepped, fine, folded, near)):
+        f[idx] = x
+    out_p[idx] = p
+    return _Refined(out_p, reliable, *flags, rms_median)

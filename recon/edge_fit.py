@@ -267,9 +267,12 @@ def frame(a, b):
     return t, np.column_stack([-t[:, 1], t[:, 0]]), length
 
 
-def reject_rough(good, rms):
+def reject_rough(good, rms, median_px=None):
     """``good`` without the edges that a quadratic follows much worse than this image's other
-    edges (bent by something: a shear band across the marker, an occluder)."""
-    if good.any():
-        good &= rms <= max(ROUGH_EDGE_FACTOR * float(np.median(rms[good])), ROUGH_EDGE_MIN_PX)
+    edges (bent by something: a shear band across the marker, an occluder). ``median_px``: the
+    image's median edge rms when ``rms`` are not a fair sample of its edges (default: theirs)."""
+    if median_px is None and good.any():
+        median_px = float(np.median(rms[good]))
+    if median_px is not None and np.isfinite(median_px):
+        good &= rms <= max(ROUGH_EDGE_FACTOR * median_px, ROUGH_EDGE_MIN_PX)
     return good

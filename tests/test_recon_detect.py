@@ -178,6 +178,101 @@ def test_opencv_subpix_is_biased_where_ours_is_not():
     assert theirs > 0.1
 
 
+class _Band:
+    """A shear band across the flat sheet (board mm): points slip by ``slip·step(d)`` along the
+    band, d the signed distance to its centre line, step a C² quintic over ±half_width. The slip
+    is along the band, so d and the step are the same before and after: the inverse is exact."""
+
+    def __init__(self, point, normal, slip_mm, half_width_mm):
+        self.p = np.asarray(point, float)
+        self.m = np.asarray(normal, float) / np.linalg.norm(normal)
+        self.u = np.array([-self.m[1], self.m[0]])
+        self.slip, self.w = slip_mm, half_width_mm
+
+    def _offset(self, x, y):
+        t = np.clip(((x - self.p[0]) * self.m[0] + (y - self.p[1]) * self.m[1] + self.w)
+                    / (2 * self.w), 0.0, 1.0)
+        return self.slip * t ** 3 * (10 - 15 * t + 6 * t * t)
+
+    def shear(self, q):
+        return q + self._offset(q[:, 0], q[:, 1])[:, None] * self.u
+
+    def unshear(self, x, y):
+        o = self._offset(x, y)
+        return x - o * self.u[0], y - o * self.u[1]
+
+
+def _draw_sheared_board(layout: TargetLayout, H: np.ndarray, size: tuple[int, int], band: _Band,
+                        ss: int = 4, blur_px: float = 0.5, noise_dn: float = 1.0) -> np.ndarray:
+    """As ``_draw_board``, the sheet sheared by ``band`` before the homography (vectorised)."""
+    cs = layout.membrane_charuco
+    ids, obj, _, bits = _board(layout)
+    w, h = size
+    s = cs.square_mm
+    n = next(iter(bits.values())).shape[0]
+    bit_mm = cs.marker_mm / n
+    sq = np.floor(obj.mean(1) / s).astype(int)
+    marker_at = np.full((cs.squares_y, cs.squares_x), -1)
+    marker_at[sq[:, 1], sq[:, 0]] = np.arange(len(ids))
+    parity = int(sq[0].sum()) % 2
+    B = np.stack([bits[int(i)] for i in ids]).astype(float)
+    Hi = np.linalg.inv(H)
+    u = (np.arange(w * ss) + 0.5) / ss - 0.5
+    refl = np.zeros((h, w))
+    for r0 in range(0, h, 16):
+        rows = np.arange(r0, min(r0 + 16, h))
+        uu, vv = np.meshgrid(u, (rows[:, None] + (np.arange(ss) + 0.5) / ss - 0.5).ravel())
+        p = np.stack([uu, vv, np.ones_like(uu)], -1) @ Hi.T
+        x, y = band.unshear(p[..., 0] / p[..., 2], p[..., 1] / p[..., 2])
+        i, j = np.floor(x / s).astype(int), np.floor(y / s).astype(int)
+        on = (i >= 0) & (i < cs.squares_x) & (j >= 0) & (j < cs.squares_y)
+        val = np.where(on, np.where((i + j) % 2 == parity, 1.0, 0.0), 1.0)
+        k = np.where(on, marker_at[np.clip(j, 0, cs.squares_y - 1),
+                                   np.clip(i, 0, cs.squares_x - 1)], -1)
+        tl = obj[np.maximum(k, 0), 0]
+        bi = np.floor((x - tl[..., 0]) / bit_mm).astype(int)
+        bj = np.floor((y - tl[..., 1]) / bit_mm).astype(int)
+        inside = (k >= 0) & (bi >= 0) & (bi < n) & (bj >= 0) & (bj < n)
+        val[inside] = B[k[inside], bj[inside], bi[inside]]
+        refl[rows] = val.reshape(len(rows), ss, w, ss).mean((1, 3))
+    dn = cv2.GaussianBlur(20.0 + 200.0 * refl, (0, 0), blur_px)
+    dn += np.random.default_rng(0).normal(0.0, noise_dn, dn.shape)
+    return np.clip(np.rint(dn), 0, 255).astype(np.uint8)
+
+
+def test_corners_next_to_a_shear_band_are_found_where_the_markers_are_lost():
+    """A shear band (0.6 mm slip over ±2 mm, as the sheared sand's) along a diagonal of the
+    sheet, 3.5 mm beside a line of inner corners: the markers it crosses are lost and the long
+    edge windows straddle it. The corners beside it (≤ 3.7 mm away) are still measured — from
+    the X-corners round them, with short edge windows — within 0.03 px of their true image
+    (the crossing of the sheared sheet's edges, exact here); the old refinement lost 7 of 20."""
+    sheet = CharucoSheet(squares_x=6, squares_y=5, square_mm=10.22, marker_mm=7.6)
+    layout = TargetLayout(dictionary="DICT_6X6_1000", membrane_charuco=sheet)
+    ppm = 8.5
+    w, h = int(6 * 10.22 * ppm * 1.2) + 30, int(5 * 10.22 * ppm * 1.2) + 30
+    H = _homography(ppm, (0.0, 0.0), 0.001 / ppm * 5, 12.0)
+    shift = np.array([w / 2, h / 2]) - _apply(H, np.array([[3 * 10.22, 2.5 * 10.22]]))[0]
+    H = np.array([[1, 0, shift[0]], [0, 1, shift[1]], [0, 0, 1]]) @ H
+    diag = np.array([1.0, -1.0]) / np.sqrt(2)
+    band = _Band(np.array([3 * 10.22, 2 * 10.22]) + 3.5 * diag, diag, 0.6, 2.0)
+    img = _draw_sheared_board(layout, H, (w, h), band)
+    det = detect_image(img, layout)
+
+    _, _, corners_mm, _ = _board(layout)
+    truth = _apply(H, band.shear(corners_mm))
+    dist = np.abs((corners_mm - band.p) @ band.m)
+    near = np.nonzero(dist < 4.0)[0]
+    assert len(det.marker_ids) <= 10, "the band should cost the markers it crosses"
+    assert any("markers dropped" in w for w in det.warnings)
+    err = dict(zip(det.corner_ids.tolist(),
+                   np.linalg.norm(det.corner_points - truth[det.corner_ids], axis=1)))
+    found = [c for c in near if c in err]
+    # the line's end corner (on the sheet's edge: too few neighbours) may stay lost
+    assert len(found) >= len(near) - 1, (sorted(err), near.tolist())
+    assert max(err[c] for c in found) < 0.03, {c: round(err[c], 4) for c in found}
+    assert len(det.corner_ids) >= 19 and max(err.values()) < 0.05
+
+
 # ----------------------------------------------------------------------------------------------
 # 2. Rendered photo sets (skipped without /tmp/ds)
 # ----------------------------------------------------------------------------------------------
