@@ -52,10 +52,17 @@ def result_json(rec, reads, camera, elapsed: dict) -> dict:
         "volume": {"soil_mm3": s.soil_volume_mm3, "sigma_mm3": rec.volume_sigma_mm3,
                    "sigma_points_mm3": rec.volume_sigma_points_mm3,
                    "sigma_model_mm3": rec.volume_sigma_model_mm3,
-                   "sigma_scope": "√(points² + model²): points = the targets' measurement "
-                                  "uncertainty propagated through the surface fit; model = the "
-                                  "surface's sampling error (grouped jackknife over the membrane "
-                                  "targets: a bulge or shear band the rows do not resolve)",
+                   "sigma_rig_mm3": rec.volume_sigma_rig_mm3,
+                   "sigma_detector_mm3": rec.volume_sigma_detector_mm3,
+                   "per_rig_unit_mm3": rec.volume_per_rig_unit,
+                   "sigma_scope": "√(points² + model² + rig² + detector²): points = the targets' "
+                                  "measurement uncertainty propagated through the surface fit; "
+                                  "model = the surface's sampling error (grouped jackknife over "
+                                  "the membrane targets: a bulge or shear band the rows do not "
+                                  "resolve); rig = the rig file's wall_mm, n_acrylic, n_water to "
+                                  "their stated *_sigma (per_rig_unit_mm3: dV per mm of wall, per "
+                                  "unit of index; common to every set of one test); detector = a "
+                                  "detection bias shared by all targets of a kind",
                    "fourier_order": s.fourier_order,
                    "faceted_mm3": s.faceted_volume_mm3},
         "sections": {"z_mm": s.section_z_mm, "area_mm2": s.section_area_mm2},
@@ -127,8 +134,9 @@ def run(args) -> int:
     write_json(out / "result.json", result_json(rec, good, camera, {"decode_detect": t_detect}))
     write_mesh(out / "soil.ply", soil_mesh(rec.surface_model))
     s = rec.surface
-    print(f"soil volume {s.soil_volume_mm3:.1f} ± {rec.volume_sigma_mm3:.1f} mm³ "
-          f"(faceted {s.faceted_volume_mm3:.1f}); {len(rec.points)} targets, "
+    print(f"soil volume {s.soil_volume_mm3:.1f} ± {rec.volume_sigma_mm3:.1f} mm³ (of which the rig "
+          f"file's tolerances {rec.volume_sigma_rig_mm3:.1f}; faceted {s.faceted_volume_mm3:.1f}); "
+          f"{len(rec.points)} targets, "
           f"{len(rec.unresolved)} unresolved; {time.perf_counter() - t0:.1f} s")
     print(f"wrote {out / 'result.json'} and {out / 'soil.ply'}")
     return 0

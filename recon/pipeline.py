@@ -21,9 +21,10 @@ from recon.refraction import RefractiveIndices, pixel_rays, trace_into_water
 from recon.rig import RigGeometry
 from recon.surface import SurfaceModel, SurfaceResult, fit_surface
 from recon.targets import TargetLayout
-from recon.triangulate import (WallCheck, ray_distance_triangulate, refine_through_cell,
-                               wall_thickness_check)
-from recon.uncertainty import ScaleCheck, point_sigma_factor, pooled, ring_circle_check
+from recon.rig_sensitivity import RIG_PARAMETERS, WallCheck, rig_sensitivities
+from recon.triangulate import ray_distance_triangulate, refine_through_cell
+from recon.uncertainty import (DETECTION_BIAS_PX, ScaleCheck, detection_bias_shift,
+                               point_sigma_factor, pooled, ring_circle_check)
 
 
 class ReconstructionError(ValueError):
@@ -60,9 +61,12 @@ class Reconstruction:
     unresolved: dict[str, str]               # key → reason
     surface_model: SurfaceModel | None
     surface: SurfaceResult | None
-    volume_sigma_mm3: float                  # total: √(points² + model²)
+    volume_sigma_mm3: float                  # total: √(points² + model² + rig² + detector²)
     volume_sigma_points_mm3: float           # the points' σ propagated through the surface fit
     volume_sigma_model_mm3: float            # the surface's sampling error (grouped jackknife)
+    volume_sigma_rig_mm3: float              # the rig file's wall and indices, to their σ
+    volume_sigma_detector_mm3: float         # a bias common to the detector's points
+    volume_per_rig_unit: dict[str, float]    # dV/dp (mm³ per mm of wall, per unit of index)
     marker_sigma_check: ScaleCheck           # rings' scatter / σ; > 1 scaled the marker corners' σ
     wall_check: WallCheck | None             # the wall thickness the water sightings prefer
     timings_s: dict[str, float]
@@ -125,6 +129,26 @@ def marker_centres_from_corners(points: dict[str, np.ndarray], sigma: dict[str, 
             centres[base] = np.mean([points[k] for k in ks], axis=0)
             sig[base] = np.sqrt(np.sum([sigma[k] ** 2 for k in ks], axis=0)) / 4
     return centres, sig
+
+
+def _detector_volume_sigma(response, corner_points, keys, key_index, ref, model, layout) -> float:
+    """σ of the volume from a detection bias common to a kind of target (recon.uncertainty):
+    the membrane's points moved radially, each end ring's axially, by the bias at its worst;
+    the three combined as independent."""
+    groups = layout.ids_by_group()
+    ring_of = {i: g for g in ("pedestal", "cap") for i in groups[g]}
+    P = np.array([corner_points.get(k, np.full(3, np.nan)) for k in keys])
+    rel = np.where(np.isfinite(P), P, 0.0) - model.axis_point
+    radial = rel - np.outer(rel @ model.axis_dir, model.axis_dir)
+    radial /= np.maximum(np.linalg.norm(radial, axis=1), 1e-9)[:, None]
+    part = np.array([ring_of.get(int(k.split(":")[1]), "membrane") if k.startswith("marker:")
+                     else "membrane" for k in keys])
+    direction = np.where((part == "membrane")[:, None], radial, model.axis_dir)
+    bias = np.array([DETECTION_BIAS_PX["marker" if k.startswith("marker:") else "corner"] for k in keys])
+    shift = detection_bias_shift(ref.cov, ref.n_obs, ref.report["sigma_px_used"], direction, bias)
+    dv = [response({k: shift[key_index[k]] for k in corner_points if part[key_index[k]] == g})
+          for g in ("membrane", "pedestal", "cap")]
+    return float(np.sqrt(np.sum(np.square(dv))))
 
 
 def _marker_sigma_check(centres: dict[str, np.ndarray], centre_sig: dict[str, np.ndarray],
@@ -220,14 +244,9 @@ def reconstruct(detections: list[ImageDetections], camera: CameraModel, layout: 
         good = np.isfinite(ref.points).all(1)
         X = np.where(good[:, None], ref.points, np.nan)
         sigma, rms = ref.sigma, ref.rms_px
-        wall = wall_thickness_check(ref.points, img[keep], pid[keep], uv[keep], camera, poses, cell,
-                                    ns, ref.report["sigma_px_used"])
-        if abs(wall.wall_mm - wall.nominal_mm) > max(options.wall_tol_mm, 5 * wall.sigma_mm):
-            warnings.append(
-                f"wall_thickness: the water sightings fit a cell wall of {wall.wall_mm:.2f} ± "
-                f"{wall.sigma_mm:.2f} mm best, the rig file says wall_mm = {wall.nominal_mm:.2f} mm: "
-                "check [cell] wall_mm (the volume is not trustworthy)")
-            say("WARNING: " + warnings[-1])
+        sens = rig_sensitivities(ref.points, img[keep], pid[keep], uv[keep], camera, poses, cell,
+                                 ns, ref.report["sigma_px_used"])
+        wall = sens.wall
         # a point whose own sightings disagree more than the pooled σ0 says gets its own factor
         # (never below 1): few-ray points near a shear band were 7× their pooled σ
         sigma = sigma * point_sigma_factor(rms, ref.n_obs, ref.report["sigma_px_used"])[:, None]
@@ -251,6 +270,7 @@ def reconstruct(detections: list[ImageDetections], camera: CameraModel, layout: 
         f = sigma_check.factor
         sig = {k: (v * f if k.startswith("marker:") else v) for k, v in sig.items()}
         centre_sig = {k: v * f for k, v in centre_sig.items()}
+    corner_points = dict(points)
     points.update(centres)
     sig.update(centre_sig)
     if np.isfinite(sigma_check.factor):
@@ -282,10 +302,32 @@ def reconstruct(detections: list[ImageDetections], camera: CameraModel, layout: 
     # sampling error (which points were measured)
     vol_sigma_points = surf.volume_points_sigma_mm3
     vol_sigma_model = surf.volume_jackknife_sigma_mm3
-    vol_sigma = float(np.sqrt(np.nansum([vol_sigma_points ** 2, vol_sigma_model ** 2]))) \
-        if np.isfinite([vol_sigma_points, vol_sigma_model]).any() else float("nan")
+    vol_sigma_rig = vol_sigma_det = float("nan")
+    per_unit: dict[str, float] = {}
+    if options.refine:
+        t = time.perf_counter()
+        response = surf.volume_change
+        for name, h in RIG_PARAMETERS.items():
+            dX = sens.point_shift[name]
+            per_unit[name] = response({k: h * dX[key_index[k]] for k in corner_points}) / h
+        u = rig.cell.parameter_sigma()
+        vol_sigma_rig = float(np.sqrt(sum((per_unit[k] * u[k]) ** 2 for k in per_unit)))
+        if abs(wall.wall_mm - wall.nominal_mm) > max(options.wall_tol_mm, 5 * wall.sigma_mm):
+            dv = per_unit["wall_mm"] * (wall.wall_mm - wall.nominal_mm)
+            warnings.append(
+                f"wall_thickness: the water sightings fit a cell wall of {wall.wall_mm:.2f} ± "
+                f"{wall.sigma_mm:.2f} mm best, the rig file says wall_mm = {wall.nominal_mm:.2f} mm "
+                f"(a wall that far off moves the volume by {100 * dv / surf.soil_volume_mm3:+.2f} %): "
+                "check [cell] wall_mm (the volume is not trustworthy)")
+            say("WARNING: " + warnings[-1])
+        vol_sigma_det = _detector_volume_sigma(response, corner_points, keys, key_index, ref,
+                                               model, layout)
+        timings["volume_sigma"] = time.perf_counter() - t
+    parts = [vol_sigma_points, vol_sigma_model, vol_sigma_rig, vol_sigma_det]
+    vol_sigma = float(np.sqrt(np.nansum(np.square(parts)))) if np.isfinite(parts).any() else float("nan")
     say(f"soil volume {surf.soil_volume_mm3:.1f} ± {vol_sigma:.1f} mm³ (points {vol_sigma_points:.1f}, "
-        f"surface sampling {vol_sigma_model:.1f})")
+        f"surface sampling {vol_sigma_model:.1f}, rig file {vol_sigma_rig:.1f}, detector bias "
+        f"{vol_sigma_det:.1f})")
     return Reconstruction(
         bundle=bundle, cell=cell, cell_report=cell_report, points=points,
         sigma=sig,
@@ -293,5 +335,7 @@ def reconstruct(detections: list[ImageDetections], camera: CameraModel, layout: 
         point_rms_px={k: float(rms[key_index[k]]) for k in points if k in key_index},
         unresolved=unresolved, surface_model=model, surface=surf, volume_sigma_mm3=vol_sigma,
         volume_sigma_points_mm3=vol_sigma_points, volume_sigma_model_mm3=vol_sigma_model,
+        volume_sigma_rig_mm3=vol_sigma_rig, volume_sigma_detector_mm3=vol_sigma_det,
+        volume_per_rig_unit=per_unit,
         marker_sigma_check=sigma_check, wall_check=wall,
         timings_s=timings, warnings=warnings)

@@ -9,13 +9,21 @@ from dataclasses import dataclass, field
 
 @dataclass(frozen=True)
 class CellNominal:
+    # defaults: config/rig.geometry.sim.toml's catalogue and handbook values for the 6.5″ cell
     outer_radius_mm: float = 82.55
-    wall_mm: float = 9.65
+    wall_mm: float = 9.652
     axis_xy_mm: tuple[float, float] = (0.0, 0.0)    # where the cell axis roughly is
     z_range_mm: tuple[float, float] = (-80.0, 225.0)  # global heights of the tube's ends
-    n_air: float = 1.000277
-    n_acrylic: float = 1.491
+    n_air: float = 1.0003
+    n_acrylic: float = 1.49
     n_water: float = 1.333
+    # standard uncertainties of the three above, propagated into the volume's σ: the wall as
+    # measured at the tube's ends (a catalogue wall unmeasured is ± 5–10 %: say so here), a
+    # handbook n_acrylic (cast PMMA grades 1.489–1.492 at 589 nm), n_water with the cell
+    # water's temperature known to ±1 °C (−0.0001 per °C) at the camera's light
+    wall_sigma_mm: float = 0.03
+    n_acrylic_sigma: float = 0.001
+    n_water_sigma: float = 0.0001
 
     def __post_init__(self) -> None:
         if not 0 < self.wall_mm < self.outer_radius_mm:
@@ -23,6 +31,15 @@ class CellNominal:
         for name in ("n_air", "n_acrylic", "n_water"):
             if not 1.0 <= getattr(self, name) < 3.0:
                 raise ValueError(f"{name} = {getattr(self, name)}: expected a refractive index in [1, 3)")
+        for name in ("wall_sigma_mm", "n_acrylic_sigma", "n_water_sigma"):
+            if not 0.0 <= getattr(self, name) < 1.0:
+                raise ValueError(f"{name} = {getattr(self, name)}: expected a standard uncertainty "
+                                 "≥ 0 (and < 1)")
+
+    def parameter_sigma(self) -> dict[str, float]:
+        """Standard uncertainty of each refraction-model parameter (recon.rig_sensitivity)."""
+        return {"wall_mm": self.wall_sigma_mm, "n_acrylic": self.n_acrylic_sigma,
+                "n_water": self.n_water_sigma}
 
 
 @dataclass(frozen=True)

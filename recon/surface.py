@@ -48,7 +48,7 @@ from recon.surface_basis import band_columns, design, uniform_knots
 from recon.surface_model import SurfaceModel
 from recon.targets import TargetLayout
 from recon.volume import faceted_volume, soil_mesh, soil_volume
-from recon.volume_sigma import jackknife_volume_sigma, points_volume_sigma
+from recon.volume_sigma import jackknife_volume_sigma, point_volume_gradient, points_volume_sigma
 
 __all__ = [
     "fit_surface", "SurfaceResult", "SurfaceModel", "EndFace", "MembraneTarget",
@@ -79,6 +79,13 @@ class SurfaceResult:
     volume_jackknife_sigma_mm3: float = float("nan")
     volume_points_sigma_mm3: float = float("nan")   # from the points' σ (``sigma``), linearised
     fourier_order: int = 0
+    # ∂V/∂X (mm²) of every point the volume depends on (``volume_sigma.point_volume_gradient``)
+    volume_gradient: dict[str, np.ndarray] | None = None
+
+    def volume_change(self, shift: dict[str, np.ndarray]) -> float:
+        """The soil volume's first-order change (mm³) when points move by ``shift`` (key → mm)."""
+        g = self.volume_gradient or {}
+        return float(sum(g[k] @ np.asarray(v, float) for k, v in shift.items() if k in g))
 
 
 def fit_surface(points: dict[str, np.ndarray], layout: TargetLayout, specimen: SpecimenNominal,
@@ -314,13 +321,14 @@ def fit_surface(points: dict[str, np.ndarray], layout: TargetLayout, specimen: S
     pts_sigma = float("nan")
     if sigma is not None:
         pts_sigma = points_volume_sigma(model, mem, A, keep, lhs, theta, points, sigma, layout)
+    grad = point_volume_gradient(model, mem, A, keep, lhs, theta, points, layout)
     faceted = faceted_volume(points, layout, model)
     if fit_rms > 0.1:
         warnings.append(f"membrane points {fit_rms:.3f} mm RMS from the fitted surface "
                         "(expected ≲ 0.03 mm): check the triangulation and the layout")
     _coverage_warnings(theta[keep], columns, warnings)
     result = SurfaceResult(vol, faceted, a, d, model.s_bottom, model.s_top, z_sec, a_sec,
-                           fit_rms, resid, tuple(warnings), jk_sigma, pts_sigma, M)
+                           fit_rms, resid, tuple(warnings), jk_sigma, pts_sigma, M, grad)
     return model, result
 
 

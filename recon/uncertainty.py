@@ -94,3 +94,27 @@ def point_sigma_factor(rms_px: np.ndarray, n_obs: np.ndarray, sigma0_px: float) 
         s = np.sqrt(rms * rms * n / (2 * n - 3))
         f = np.where(np.isfinite(s) & (n >= 2) & (sigma0_px > 0), s / sigma0_px, 1.0)
     return np.maximum(f, 1.0)
+
+
+# Standard uncertainty (px) of a detection bias common to all sightings of a target kind, along
+# the image direction that moves a point radially (or axially): measured against the Fermat
+# projection of the truth on rendered sets (tests/benchmarks/bench_detector_bias.py): ArUco
+# marker corners (membrane and end rings) 0.0005–0.014 px, RMS 0.007 over 21 groups of 100–2900
+# sightings; a ChArUco sheet's X-corners −0.0002 … +0.0009 px over 4 sets.
+DETECTION_BIAS_PX = {"marker": 0.007, "corner": 0.001}
+
+
+def detection_bias_shift(cov: np.ndarray, n_obs: np.ndarray, sigma_px: float,
+                         direction: np.ndarray, bias_px: float | np.ndarray) -> np.ndarray:
+    """The 3D shift (P, 3) mm of each point along ``direction`` (P, 3 unit) from an image bias of
+    ``bias_px`` in every one of its ``n_obs`` sightings, at its worst (aligned with the image
+    direction that moves the point along ``direction``): by Cauchy–Schwarz on the least-squares
+    solution, |dᵀ(JᵀJ)⁻¹Jᵀv| ≤ √(dᵀ(JᵀJ)⁻¹d)·‖v‖ with ‖v‖ = bias·√n; (JᵀJ)⁻¹ = cov / σ0².
+    ``cov`` (P, 3, 3) the refinement's point covariance at image noise ``sigma_px``.
+
+    A bias shared by every target of a kind moves them all the same way: the volume error it
+    makes does not average down with the number of targets, unlike the points' own σ."""
+    d = np.asarray(direction, float)
+    unit = np.sqrt(np.einsum("pi,pij,pj->p", d, np.asarray(cov, float), d)) / float(sigma_px)
+    amp = np.asarray(bias_px, float) * np.sqrt(np.asarray(n_obs, float)) * unit
+    return np.where(np.isfinite(amp), amp, 0.0)[:, None] * d

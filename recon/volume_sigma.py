@@ -41,6 +41,31 @@ def _volume_sensitivities(model: SurfaceModel, A, keep, lhs) -> np.ndarray:
     return np.where(keep, A @ np.linalg.solve(lhs, grad), 0.0)
 
 
+def point_volume_gradient(model: SurfaceModel, mem, A, keep, lhs, theta, points,
+                          layout: TargetLayout) -> dict[str, np.ndarray]:
+    """∂V/∂X (mm², global) of every point the volume depends on, linearised about the fit:
+    a membrane point through its radius (∂V/∂ρ_i along its radial direction), an end ring's
+    marker through its face's height (∓ face area / markers, along the axis; spread over its
+    four corners when they are in ``points``, the centre being their mean). The volume's
+    response to any small shift of the points is then Σ ∂V/∂X_i · δX_i (shared errors: the rig
+    file's refraction model, a detector's common bias)."""
+    g = _volume_sensitivities(model, A, keep, lhs)
+    er = np.cos(theta)[:, None] * model.e1 + np.sin(theta)[:, None] * model.e2
+    grad = {t.key: g[i] * er[i] for i, t in enumerate(mem) if keep[i] and g[i] != 0.0}
+    for ring, face, sign in ((layout.pedestal, model.bottom, -1.0), (layout.cap, model.top, 1.0)):
+        keys = [f"marker:{i}" for i in ring.ids if f"marker:{i}" in points]
+        if not keys or not face.measured:
+            continue
+        gk = sign * np.pi * (face.ring_radius_mm - model.t0_mm) ** 2 / len(keys) * model.axis_dir
+        for k in keys:
+            corners = [f"{k}:{c}" for c in range(4)]
+            if all(c in points for c in corners):
+                grad.update({c: gk / 4 for c in corners})
+            else:
+                grad[k] = gk
+    return grad
+
+
 def points_volume_sigma(model: SurfaceModel, mem, A, keep, lhs, theta, points, sigma,
                         layout: TargetLayout) -> float:
     """σ of the volume from independent point errors: Σ (∂V/∂ρ_i σ_ρ,i)² over the membrane

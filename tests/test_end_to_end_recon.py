@@ -135,7 +135,7 @@ def test_missing_control_targets_and_a_wrong_refractive_index_are_named(photo_se
 # The simulated cell's wall is the rig file's 9.65 mm. 8.0 and 11.0 mm are the neighbouring stock
 # tubes entered by mistake (5/16" ≈ 7.9 mm, 7/16" ≈ 11.1 mm); ±0.5 mm is within the wall tolerance
 # of extruded acrylic tube (about ±10 %) or a caliper reading taken on a worn tube end.
-NOMINAL_WALL_MM = 9.65
+NOMINAL_WALL_MM = 9.652    # the shipped sim rig file's (catalogue 0.38"); the world's is 9.65
 WRONG_WALLS_MM = (8.0, 9.15, 10.15, 11.0)
 
 

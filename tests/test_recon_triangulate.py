@@ -225,7 +225,7 @@ def test_the_sightings_tell_which_wall_thickness_they_went_through(rig_wall):
     """Sightings made through a 9.65 mm wall, refined with the rig file's wall: one Gauss–Newton
     step in the wall (points eliminated) lands on the true wall from either side."""
     from dataclasses import replace
-    from recon.triangulate import wall_thickness_check
+    from recon.rig_sensitivity import wall_thickness_check
     cell, cam, poses, P, I, J, uv0 = _scene(seed=12, n_points=300)
     uv = uv0 + np.random.default_rng(13).normal(0, 0.03, uv0.shape)
     rig_cell = replace(cell, wall_mm=rig_wall)
@@ -413,3 +413,30 @@ def test_triangulating_measured_corners_with_true_poses_and_cell(measured):
     assert ok.sum() >= 10  # 4 rendered views (CI) resolve ~13, the 8 stored ones ~47
     assert np.sqrt(np.mean(e_rf ** 2)) < 0.05
     assert all(ref.reason[p] for p in np.nonzero(~ok)[0])
+
+
+@pytest.mark.parametrize("name, h", [("wall_mm", 0.1), ("n_acrylic", 0.002), ("n_water", 0.001)])
+def test_point_shifts_per_rig_parameter_match_refitting_with_the_parameter_changed(name, h):
+    """dX/dp from one linearisation (points eliminated) against the points refined again with
+    the rig parameter actually changed: the shift the volume's rig σ is built from."""
+    from dataclasses import replace
+    from recon.rig_sensitivity import rig_sensitivities
+    cell, cam, poses, P, I, J, uv0 = _scene(seed=21, n_points=150)
+    uv = uv0 + np.random.default_rng(22).normal(0, 0.03, uv0.shape)
+    O, D = _rays(cam, poses, I, uv)
+    q, w, _ = trace_into_water(O, D, cell, *NS)
+    rt = ray_distance_triangulate(q, w, J, len(P))
+    ref = refine_through_cell(rt.points, I, J, uv, cam, poses, cell, NS)
+    sens = rig_sensitivities(ref.points, I, J, uv, cam, poses, cell, NS, ref.report["sigma_px_used"])
+    if name == "wall_mm":
+        cell_h, ns_h = replace(cell, wall_mm=cell.wall_mm + h), NS
+    else:
+        cell_h, ns_h = cell, NS._replace(**{name: getattr(NS, name) + h})
+    moved = refine_through_cell(ref.points, I, J, uv, cam, poses, cell_h, ns_h).points - ref.points
+    predicted = h * sens.point_shift[name]
+    ok = np.isfinite(moved).all(1)
+    size = np.sqrt(np.mean(np.sum(moved[ok] ** 2, 1)))
+    miss = np.sqrt(np.mean(np.sum((predicted[ok] - moved[ok]) ** 2, 1)))
+    print(f"\n{name} + {h}: points move {1000 * size:.2f} µm RMS, linearised off by {1000 * miss:.3f} µm")
+    assert size > 1e-3                        # the parameter matters at this step …
+    assert miss < 0.03 * size                 # … and the linearisation gets its effect
