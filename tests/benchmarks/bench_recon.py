@@ -98,6 +98,9 @@ def evaluate(set_dir: Path, options=None, layout=None, rig=None, camera=None) ->
            "volume_true_mm3": V, "volume_mm3": rec.surface.soil_volume_mm3,
            "volume_err_pct": 100 * (rec.surface.soil_volume_mm3 / V - 1),
            "volume_sigma_pct": 100 * rec.volume_sigma_mm3 / V,
+           "volume_sigma_parts_pct": {k: 100 * getattr(rec, f"volume_sigma_{k}_mm3") / V
+                                      for k in ("points", "model", "rig", "detector")},
+           "volume_per_rig_unit_pct": {k: 100 * v / V for k, v in rec.volume_per_rig_unit.items()},
            "faceted_err_pct": 100 * (rec.surface.faceted_volume_mm3 / V - 1),
            "unresolved": len(rec.unresolved), "warnings": list(rec.warnings),
            "bundle_rms_px": rec.bundle.rms_px,
@@ -131,6 +134,8 @@ def main() -> int:
         r = evaluate(d, ReconOptions(refine_cell=args.refine_cell))
         print(f"{r['set']} ({r['style']}, {r['images']} images): volume {r['volume_err_pct']:+.4f} % "
               f"(reported σ {r['volume_sigma_pct']:.4f} %; faceted {r['faceted_err_pct']:+.3f} %)")
+        print("    σ parts %: " + ", ".join(f"{k} {v:.4f}" for k, v in r["volume_sigma_parts_pct"].items())
+              + "; volume % per unit: " + ", ".join(f"{k} {v:+.2f}" for k, v in r["volume_per_rig_unit_pct"].items()))
         for g in ("membrane", "pedestal", "cap"):
             if f"{g}_n" in r:
                 print(f"    {g:9} n={r[f'{g}_n']:4}  RMS {1000 * r[f'{g}_rms_mm']:.1f} µm  "
