@@ -18,12 +18,12 @@ Shear bands: a band narrower than the rows' spacing (the simulated sand: 4 mm wi
 mm apart) cannot be resolved by a smooth surface; at 0.6 mm slip that limits the volume to
 ~±0.007 % from exact points. Given the band's plane (``shear_band``: e.g. from local strains),
 a smooth step of the horizontal slip is added and the error drops to ~0.004 %. On a sheet of
-10.2 mm squares (the unseen ChArUco scenario, rows 10.2 mm apart) the band costs −0.027 % from
-exact chessboard corners and −0.032 % with the 15 corners next to the band that its photos never
-show left out (jackknife σ 0.015 / 0.011 %): no Fourier order (3–10), knot count or smoothing
-brings that inside 0.02 % without moving the other sets; the band's plane brings it to −0.005 /
-−0.006 %. The sheet's own marker corners as extra points give −0.008 / −0.011 % from exact
-points but +0.032 % from reconstructed ones (their errors; the fit is unweighted).
+10.2 mm squares (the unseen ChArUco scenario) a smooth surface reads −0.027 % from every exact
+corner and −0.032 % without the 15 next to the band that its photos never show: no Fourier
+order, knot count or smoothing mends that without moving the other sets. ``shear_band="auto"``
+searches the band's plane in the smooth fit's residuals (``recon.surface_basis.search_band``;
+half width assumed 2.5 mm): −0.005 % there from exact points, −0.005 % from the reconstructed
+ones (smooth: −0.035 %); it costs 1–3 s, so it is not the default.
 
 The parts: ``recon.specimen_geometry`` (marker centres moved onto the surface, end faces from
 the platen rings, the axis), ``recon.membrane_layout`` (the targets' places on the unstretched
@@ -39,12 +39,13 @@ from typing import Literal
 
 import numpy as np
 from numpy.polynomial.legendre import leggauss
+from scipy.linalg import cho_factor
 
 from recon.membrane_layout import MembraneTarget, membrane_targets
 from recon.rig import SpecimenNominal
 from recon.specimen_geometry import (EndFace, centres_from_corners, cylinder_axis, fit_ring,
                                      marker_centre_to_surface, ring_face)
-from recon.surface_basis import band_columns, design, uniform_knots
+from recon.surface_basis import band_columns, design, search_band, uniform_knots
 from recon.surface_model import SurfaceModel
 from recon.targets import TargetLayout
 from recon.volume import faceted_volume, soil_mesh, soil_volume
@@ -95,7 +96,8 @@ def fit_surface(points: dict[str, np.ndarray], layout: TargetLayout, specimen: S
                 end_radius_offset_mm: float | None = None, iterations: int = 3,
                 outlier_mm: float = 0.25, s_intervals: int | None = None,
                 membrane_anchored: bool = True, spare_rows: int = 1,
-                shear_band: tuple[np.ndarray, np.ndarray, float] | None = None,
+                shear_band: tuple[np.ndarray, np.ndarray, float] | Literal["auto"] | None = None,
+                band_accept: float = 0.5, band_floor_mm: float = 0.002,
                 jackknife_folds: int = 10, sigma: dict[str, np.ndarray] | None = None,
                 ) -> tuple[SurfaceModel, SurfaceResult]:
     """Fit the membrane surface to 3D target points (global mm) and integrate the soil volume.
@@ -118,6 +120,9 @@ def fit_surface(points: dict[str, np.ndarray], layout: TargetLayout, specimen: S
     ``shear_band``: (point, unit normal, half width), global mm, of a known shear band (e.g. from
     the local strains): adds a smooth step of the soil's horizontal slip across it to the
     surface, which the targets' row spacing cannot resolve on its own (see the module notes).
+    "auto": the band is searched for in the smooth fit's residuals and modelled if it removes
+    more than ``band_accept`` of their squares and more than ``band_floor_mm`` RMS over the
+    points (a warning says so; the jackknife σ then holds the found plane fixed).
     ``fourier_order``: default a quarter of the membrane's columns (≥ 4 points per shortest
     wavelength round the specimen). Half the columns (all the row can carry) made the fit nearly
     square per row: on the sheared sand 15 unresolved corners of 299 moved the volume by 0.027 %.
@@ -129,6 +134,7 @@ def fit_surface(points: dict[str, np.ndarray], layout: TargetLayout, specimen: S
     points through their end face's height), treating the points as independent.
     """
     warnings: list[str] = []
+    points_given = points
     targets = membrane_targets(layout)
     R0, t0 = specimen.diameter_mm / 2, specimen.membrane_mm
     on_surface = marker_centres == "surface"
@@ -241,7 +247,10 @@ def fit_surface(points: dict[str, np.ndarray], layout: TargetLayout, specimen: S
 
     keep = np.ones(len(mem), bool)
     band = None
-    if shear_band is not None:      # plane (point, normal) and half width, global → s = s0 + gx x + gy y
+    auto_band = isinstance(shear_band, str)
+    if auto_band and shear_band != "auto":
+        raise ValueError(f"shear_band={shear_band!r}: expected None, 'auto' or (point, normal, half width)")
+    if shear_band is not None and not auto_band:      # plane (point, normal) and half width, global → s = s0 + gx x + gy y
         bp, bn, bw = np.asarray(shear_band[0], float), np.asarray(shear_band[1], float), float(shear_band[2])
         nf = np.array([bn @ e1, bn @ e2, bn @ d])
         band = ((bp - a) @ bn / nf[2], -nf[0] / nf[2], -nf[1] / nf[2], bw)
@@ -298,6 +307,25 @@ def fit_surface(points: dict[str, np.ndarray], layout: TargetLayout, specimen: S
                 warnings.append("left out of the surface fit (off the surface by > "
                                 f"{max(outlier_mm, 6 * mad):.2f} mm): "
                                 + ", ".join(f"{mem[i].key} ({res[i]:+.2f} mm)" for i in np.flatnonzero(bad)))
+    if auto_band:
+        res_k = (rho - A @ sol)[keep]
+        found, gain = search_band(A[keep], res_k, cho_factor(lhs), theta[keep], s[keep], R0 + t0,
+                                  (s_lo, s_hi), columns)
+        share = gain / max(float(res_k @ res_k), 1e-300)
+        if share > band_accept and gain > len(res_k) * band_floor_mm ** 2:
+            s0, gx, gy, w = found
+            normal = d - gx * e1 - gy * e2
+            model, result = fit_surface(
+                points_given, layout, specimen, marker_centres=marker_centres,
+                use_membrane_markers=use_membrane_markers, fourier_order=fourier_order,
+                smoothing=smoothing, end_weight=end_weight, end_radius_offset_mm=end_radius_offset_mm,
+                iterations=iterations, outlier_mm=outlier_mm, s_intervals=s_intervals,
+                membrane_anchored=membrane_anchored, spare_rows=spare_rows,
+                shear_band=(a + s0 * d, normal / np.linalg.norm(normal), w),
+                jackknife_folds=jackknife_folds, sigma=sigma)
+            note = (f"shear band found in the membrane points (it removes {100 * min(share, 1.0):.0f} % "
+                    f"of a smooth surface's squared residuals; half width {w:.1f} mm assumed)")
+            return model, replace(result, warnings=(note,) + result.warnings)
     if model.band is not None:
         s0, gx, gy, _ = model.band
         dip = np.rad2deg(np.arctan(np.hypot(gx, gy)))

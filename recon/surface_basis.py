@@ -2,8 +2,9 @@
 
 A radius ``r(θ, s) = Σ c_km B_k(s) F_m(θ)`` is linear in its coefficients: ``design`` gives the
 rows of the least-squares problem (or of a derivative), ``evaluate`` the radius at scattered
-points. ``band_columns`` adds a shear band's smooth step of horizontal slip. Lengths mm, angles
-radians.
+points. ``band_columns`` adds a shear band's smooth step of horizontal slip; ``band_gains`` and
+``search_band`` find the band plane whose step most lowers a smooth fit's misfit (for
+``fit_surface(shear_band="auto")``). Lengths mm, angles radians.
 """
 from __future__ import annotations
 
@@ -64,3 +65,153 @@ def uniform_knots(lo: float, hi: float, n_intervals: int) -> np.ndarray:
     """Clamped cubic knots on [lo, hi] with ``n_intervals`` equal intervals."""
     inner = np.linspace(lo, hi, n_intervals + 1)
     return np.concatenate([[lo] * 3, inner, [hi] * 3])
+
+
+def _band_steps(theta, s, rho, planes) -> np.ndarray:
+    """band_columns for K planes (K × 4: s0, gx, gy, half width) at N points: K × N × 2."""
+    s0, gx, gy, w = (planes[:, i:i + 1] for i in range(4))
+    c, sn = np.cos(theta)[None], np.sin(theta)[None]
+    dist = (s[None] - s0 - rho * (gx * c + gy * sn)) / np.sqrt(1.0 + gx * gx + gy * gy)
+    S = _smooth_step(dist / w)
+    return np.stack([S * c, S * sn], axis=-1)
+
+
+def band_gains(A, res, lhs_factor, theta, s, rho, planes) -> np.ndarray:
+    """How much each candidate shear band (K × 4 planes, as ``band_columns``) lowers a linear
+    least-squares fit's objective, its two slip columns added to the design ``A`` (N × n) whose
+    normal matrix (with any penalty or constraint rows) has the Cholesky factor ``lhs_factor``
+    and whose residuals are ``res``: qᵀ S⁻¹ q with q = Bᵀ res, S = BᵀB − (AᵀB)ᵀ lhs⁻¹ (AᵀB)."""
+    from scipy.linalg import cho_solve
+    B = _band_steps(theta, s, rho, np.atleast_2d(planes))            # K × N × 2
+    K, N = B.shape[:2]
+    q = np.einsum("knj,n->kj", B, res)
+    D = np.einsum("kni,knj->kij", B, B)
+    C = A.T @ B.transpose(1, 0, 2).reshape(N, 2 * K)                  # n × 2K
+    X = cho_solve(lhs_factor, C)
+    S = D - np.einsum("nki,nkj->kij", C.reshape(-1, K, 2), X.reshape(-1, K, 2))
+    det = S[:, 0, 0] * S[:, 1, 1] - S[:, 0, 1] * S[:, 1, 0]
+    ok = det > 1e-12 * np.maximum(D[:, 0, 0] * D[:, 1, 1], 1e-300)
+    inv_q0 = S[:, 1, 1] * q[:, 0] - S[:, 0, 1] * q[:, 1]
+    inv_q1 = -S[:, 1, 0] * q[:, 0] + S[:, 0, 0] * q[:, 1]
+    return np.where(ok, (q[:, 0] * inv_q0 + q[:, 1] * inv_q1) / np.where(ok, det, 1.0), 0.0)
+
+
+def _column_steps(theta, s, res, columns: int, w: float, s_range):
+    """Per vertical line of targets (azimuths clustered): the height where a step of half width
+    ``w`` best explains the residuals (after a cubic in s is taken out), and that gain."""
+    order = np.argsort(theta)
+    th = theta[order]
+    cut = np.flatnonzero(np.diff(th) > 0.25 * 2 * np.pi / columns) + 1
+    grid = np.arange(s_range[0] + 1.0, s_range[1] - 0.5, 0.5)
+    out = []
+    for idx in np.split(order, cut):
+        if len(idx) < 6:
+            continue
+        sj, rj = s[idx], res[idx]
+        P = np.vander((sj - sj.mean()) / 50.0, 4)
+        Q = np.linalg.qr(P)[0]
+        U = _smooth_step((sj[None] - grid[:, None]) / w)                 # G × n_j
+        U = U - (U @ Q) @ Q.T
+        g = (U @ rj) ** 2 / np.maximum(np.einsum("ij,ij->i", U, U), 1e-12)
+        k = int(np.argmax(g))
+        out.append((float(np.mean(theta[idx])), grid[k], g[k]))
+    return np.array(out).reshape(-1, 3)
+
+
+def _distinct_best(planes, gains, n: int) -> list[int]:
+    """Indices of the ``n`` best planes that are ≥ 4 mm apart on the axis or ≥ 10° apart."""
+    normal = np.column_stack([-planes[:, 1], -planes[:, 2], np.ones(len(planes))])
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    chosen: list[int] = []
+    for i in np.argsort(gains)[::-1]:
+        if all(abs(planes[i, 0] - planes[j, 0]) > 4.0 or normal[i] @ normal[j] < np.cos(np.deg2rad(10.0))
+               for j in chosen):
+            chosen.append(int(i))
+        if len(chosen) == n:
+            break
+    return chosen
+
+
+def _planes(s0, dip_deg, az_deg, w) -> np.ndarray:
+    """Planes (K × 4: s0, gx, gy, w) of every combination of heights, dips and dip directions."""
+    S0, D, Z = (x.ravel() for x in np.meshgrid(s0, np.deg2rad(dip_deg), np.deg2rad(az_deg), indexing="ij"))
+    return np.column_stack([S0, np.tan(D) * np.cos(Z), np.tan(D) * np.sin(Z), np.full(len(S0), w)])
+
+
+def _grid_seeds(A, res, lhs_factor, theta, s, rho, s_range, w, n: int):
+    """The ``n`` best distinct planes of a coarse grid (height on the axis every 4 mm, dip
+    0–65°, dip direction every 30°), each then the best of a finer grid around it (± 2 mm,
+    ± 5° of dip, ± 10° of direction): the gain's peak is ~1° of dip and ~1 mm wide."""
+    def gains(planes):
+        return np.concatenate([band_gains(A, res, lhs_factor, theta, s, rho, planes[i:i + 256])
+                               for i in range(0, len(planes), 256)])
+    s0s = np.arange(s_range[0] + 2.0, s_range[1] - 1.0, 4.0)
+    coarse = np.vstack([_planes(s0s, [0.0], [0.0], w),
+                        _planes(s0s, [15.0, 30.0, 45.0, 55.0, 65.0], np.arange(0.0, 360.0, 30.0), w)])
+    g = gains(coarse)
+    seeds = []
+    for i in _distinct_best(coarse, g, 2 * n):
+        s0, gx, gy, _ = coarse[i]
+        dip, az = np.rad2deg(np.arctan(np.hypot(gx, gy))), np.rad2deg(np.arctan2(gy, gx))
+        fine = _planes(s0 + np.array([-2.0, -1.0, 0.0, 1.0, 2.0]), np.clip(dip + np.array([-5.0, -2.5, 0.0, 2.5, 5.0]), 0.0, 75.0),
+                       az + np.array([-10.0, 0.0, 10.0]), w)
+        gf = gains(fine)
+        k = int(np.argmax(gf))
+        seeds.append((gf[k], fine[k, :3]))
+    seeds.sort(key=lambda t: -t[0])
+    return [x for _, x in seeds[:n]]
+
+
+def _column_seed(theta, s, res, columns, rho, s_range, w, tol_mm: float = 4.0):
+    """A plane from the vertical lines of targets: each gives the height where a step best
+    explains its residuals; the plane meets the membrane where s = s0 + ρ(gx cos θ + gy sin θ),
+    a sinusoid in θ, found by consensus over every three lines (lines within ``tol_mm`` agree,
+    weighted by their gain) and a weighted fit to them. None with < 3 lines."""
+    from itertools import combinations
+    cols = _column_steps(theta, s, res, columns, w, s_range)
+    if len(cols) < 3:
+        return None
+    th, sb, g = cols.T
+    M = np.column_stack([np.ones_like(th), rho * np.cos(th), rho * np.sin(th)])
+    best, support = None, -1.0
+    for tri in combinations(range(len(th)), 3):
+        try:
+            x = np.linalg.solve(M[list(tri)], sb[list(tri)])
+        except np.linalg.LinAlgError:
+            continue
+        sup = float(g[np.abs(M @ x - sb) < tol_mm].sum())
+        if sup > support:
+            best, support = x, sup
+    if best is None:
+        return None
+    inl = np.abs(M @ best - sb) < tol_mm
+    return np.linalg.lstsq(M[inl] * np.sqrt(g[inl])[:, None], sb[inl] * np.sqrt(g[inl]), rcond=None)[0]
+
+
+def search_band(A, res, lhs_factor, theta, s, rho, s_range, columns: int,
+                half_width_mm: float = 2.5, grid_seeds: int = 3):
+    """The shear band plane (s0, gx, gy) of a slip step of the given half width that most
+    lowers the fit's objective, and that gain: Nelder–Mead on the full gain (``band_gains``)
+    from the ``grid_seeds`` best planes of a coarse grid and from the vertical lines' consensus
+    plane, the best kept (the gain's peak is narrow: ~1° of dip, 1 mm of height). Frame
+    lengths mm (the plane s = s0 + gx x + gy y). The half width is not fitted: a narrow step
+    placed in a gap of the targets bends the surface there at no cost in residuals."""
+    from scipy.optimize import minimize
+    w = half_width_mm
+    seeds = _grid_seeds(A, res, lhs_factor, theta, s, rho, s_range, w, grid_seeds)
+    col = _column_seed(theta, s, res, columns, rho, s_range, w)
+    if col is not None:
+        seeds.append(col)
+
+    def neg(x):
+        return -float(band_gains(A, res, lhs_factor, theta, s, rho, np.array([[*x, w]]))[0])
+
+    best = (np.zeros(3), 0.0)
+    for x0 in seeds:
+        opt = minimize(neg, x0, method="Nelder-Mead",
+                       options=dict(xatol=1e-3, fatol=1e-10, maxiter=150,
+                                    initial_simplex=x0 + np.vstack([np.zeros(3), np.diag([1.0, 0.05, 0.05])])))
+        if -opt.fun > best[1]:
+            best = (opt.x, -float(opt.fun))
+    x, gain = best
+    return (float(x[0]), float(x[1]), float(x[2]), w), gain

@@ -396,3 +396,52 @@ def test_a_gap_at_the_band_of_an_unseen_sheet_is_bridged_by_the_band_model():
           f"band modelled {100 * (banded.soil_volume_mm3 / V - 1):+.4f} %")
     assert abs(banded.soil_volume_mm3 / V - 1) < 1e-4
     assert abs(banded.soil_volume_mm3 / V - 1) < abs(smooth.soil_volume_mm3 / V - 1) / 3
+
+
+def _band_plane(spec):
+    return spec.to_global(spec.band_point[None])[0], spec.R @ spec.band_normal, spec.band_width
+
+
+def test_auto_band_bridges_the_gap_of_the_unseen_sheet():
+    """``shear_band="auto"`` finds the band in the smooth fit's residuals (−0.032 % → within
+    0.01 %), on the unseen sheet's gap and on a band of another dip, direction and height."""
+    import sys
+    from dataclasses import replace
+    sys.path.insert(0, str(Path(__file__).resolve().parent / "benchmarks"))
+    from scenarios import SCENARIOS, world_of
+    from tests.fakes.clock import SimClock
+    from tests.fakes.world import SHEARED_SAND, WorldConfig, default_world
+    sc = SCENARIOS["unseen_charuco6x6"]
+    w = world_of(sc)
+    truth, V = _world_points_and_volume(w)
+    pts = _without(world_points(truth), [f"corner:{i}" for i in UNSEEN_BAND_GAP])
+    _, res = fit_surface(pts, sc.layout, sc.rig.specimen, shear_band="auto", jackknife_folds=0)
+    assert "shear band found" in res.warnings[0]
+    assert abs(res.soil_volume_mm3 / V - 1) < 1e-4
+
+    cfg = WorldConfig()
+    cfg = replace(cfg, specimen=replace(cfg.specimen, band_dip_deg=45.0, band_azimuth_deg=120.0,
+                                        band_z_mm=80.0))
+    clock = SimClock(speed=None)
+    w = default_world(clock=clock, config=cfg)
+    SHEARED_SAND.run(w, clock)
+    truth, V = _world_points_and_volume(w)
+    pts = world_points(truth)
+    bp, bn, _ = _band_plane(w.specimen_geometry())
+    corners = [k for k in pts if k.startswith("corner:")]
+    near = sorted(corners, key=lambda k: abs((pts[k] - bp) @ bn))[:15]
+    model, res = fit_surface(_without(pts, near), w.layout, SpecimenNominal(), shear_band="auto",
+                             jackknife_folds=0)
+    assert abs(res.soil_volume_mm3 / V - 1) < 1e-4
+    s0, gx, gy, _ = model.band
+    n_fit = model.axis_dir - gx * model.e1 - gy * model.e2
+    assert np.degrees(np.arccos(abs(n_fit @ bn) / np.linalg.norm(n_fit))) < 3.0
+
+
+def test_auto_band_finds_none_on_a_smooth_barrel_with_noise():
+    rng = np.random.default_rng(5)
+    pts = {k: p + rng.normal(0, 0.003, 3) for k, p in barrel_points(CHARUCO).items()}
+    _, smooth = fit_surface(pts, CHARUCO, NO_MEMBRANE, jackknife_folds=0)
+    _, auto = fit_surface(pts, CHARUCO, NO_MEMBRANE, shear_band="auto", jackknife_folds=0)
+    assert not any("band" in w for w in auto.warnings), auto.warnings
+    assert auto.soil_volume_mm3 == smooth.soil_volume_mm3
