@@ -228,8 +228,9 @@ def report(style: str, vol: dict, groups: dict, K: int) -> None:
     med1, lo1, hi1 = ratio_interval(K)
     med3, lo3, hi3 = ratio_interval(K, 3 * (K - 1))
     print(f"\n{style}: {K} noise realisations of one geometry")
-    print(f"  volume scatter {vol['scatter_mm3']:.1f} mm³ ({100 * vol['scatter_mm3'] / V:.4f} %; 68 % range "
-          f"{vol['scatter_68pct_mm3'][0]:.1f}–{vol['scatter_68pct_mm3'][1]:.1f}) vs reported σ_points "
+    print(f"  volume scatter {vol['scatter_mm3']:.1f} mm³ ({100 * vol['scatter_mm3'] / V:.4f} %; "
+          f"the true noise σ {vol['scatter_68pct_mm3'][0]:.1f}–{vol['scatter_68pct_mm3'][1]:.1f} at 68 %) "
+          f"vs reported σ_points "
           f"{vol['sigma_points_mm3']:.1f} mm³: ratio {vol['scatter_over_sigma_points']:.2f} "
           f"(K={K}: the scatter itself is uncertain by −{100 * (1 - lo1):.0f}/+{100 * (hi1 - 1):.0f} %)")
     print(f"  mean volume error {vol['mean_error_mm3']:+.1f} ± {vol['mean_error_se_mm3']:.1f} mm³ "
@@ -255,6 +256,10 @@ def report(style: str, vol: dict, groups: dict, K: int) -> None:
         print(f"    {name:8} {um * g['random_3d_rms_mm']:6.1f} µm | {um * g['fixed_3d_rms_mm']:6.1f} µm "
               f"({um * g['fixed_3d_rms_noise_removed_mm']:.1f}) | σ {um * g['sigma_3d_rms_mm']:6.1f} µm;  "
               f"fixed/σ {g['fixed_over_sigma_rms']:.2f}, error/σ {g['total_over_sigma_rms']:.2f}")
+    if any(g and g["axis_ratio_rms"] < 0.5 and 0.5 < g["total_over_sigma_rms"] < 2 for g in groups.values()):
+        print("  (scatter ≪ σ but error ≈ σ: the points' σ, scaled by the sightings' residuals, also "
+              "holds errors fixed for one geometry, e.g. each sighting's detection bias; repeats show "
+              "only the noise share)")
 
 
 def main() -> int:
@@ -304,7 +309,8 @@ def main() -> int:
         if product_stamp(style) != stamp:
             print(f"  WARNING: recon/ or the configs changed during the run: rerun ({style})")
         results["styles"][style] = {
-            "product_stamp": stamp, "volume": vol, "groups": groups, "points_not_in_every_repeat": n_any - len(table),
+            "product_stamp": stamp, "volume": vol, "groups": groups,
+            "points_not_in_every_repeat": n_any - len(table),
             "marker_sigma_factor": [r["marker_sigma_factor"] for r in runs],
             "bundle_rms_px": [r["bundle_rms_px"] for r in runs],
             "warnings": sorted({w for r in runs for w in r["warnings"]}), "points": table}
