@@ -59,7 +59,7 @@ def result_json(rec, reads, camera, elapsed: dict) -> dict:
                                   "measurement uncertainty propagated through the surface fit; "
                                   "model = the surface's sampling error (grouped jackknife over "
                                   "the membrane targets: a bulge or shear band the rows do not "
-                                  "resolve); rig = the rig file's wall_mm, n_acrylic, n_water to "
+                                  "resolve); rig = the rig file's wall_mm, n_acrylic, n_water, n_air to "
                                   "their stated *_sigma (per_rig_unit_mm3: dV per mm of wall, per "
                                   "unit of index; common to every set of one test); detector = a "
                                   "detection bias shared by all targets of a kind",

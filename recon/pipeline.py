@@ -47,6 +47,10 @@ class ReconOptions:
     # more). The estimate came within 0.05 mm of the true wall at half resolution and 0.18 mm at
     # quarter from any rig-file wall between 8 and 11 mm; the volume moves ≈ 0.13 % per mm
     wall_tol_mm: float = 0.3
+    # search the membrane points for a shear band and model its step (fit_surface's "auto"):
+    # the rows of targets cannot resolve a band between them on their own (unseen 10 mm ChArUco
+    # sheet: −0.035 % → −0.005 %); a band is modelled only where it explains the residuals
+    find_shear_band: bool = True
 
 
 @dataclass
@@ -77,10 +81,10 @@ def _water_groups(layout: TargetLayout) -> set[int]:
     groups = layout.ids_by_group()
     ids = set(groups["pedestal"]) | set(groups["cap"])
     if layout.membrane_style == "aruco":
-        # a ChArUco sheet's own markers are left out: adding their corners to the sheet's
-        # X-corners made the sheared-sand volume worse (−0.042 % vs +0.020 % at half
-        # resolution, with the surface's old Fourier order of half the columns; not measured
-        # since) and fit_surface with their centres is wrong (issue 3's notes)
+        # a ChArUco sheet's own markers are left out: on exact points they help a little
+        # (unseen 10 mm sheet −0.027 → −0.008 %), but measured they make the volume worse
+        # (unseen +0.032 %, default sheet quarter resolution +0.046 %, unsheared +0.039 %): the
+        # fit is unweighted and their corners are the less accurate kind
         ids |= set(groups["membrane"])
     return ids
 
@@ -281,7 +285,8 @@ def reconstruct(detections: list[ImageDetections], camera: CameraModel, layout: 
         f"{len(unresolved)} unresolved")
 
     t = time.perf_counter()
-    model, surf = fit_surface(points, layout, rig.specimen, use_membrane_markers=False, sigma=sig)
+    model, surf = fit_surface(points, layout, rig.specimen, use_membrane_markers=False, sigma=sig,
+                              shear_band="auto" if options.find_shear_band else None)
     timings["surface"] = time.perf_counter() - t
     warnings += list(surf.warnings)
     # the pedestal and cap are rigid parts of known size: a refractive index or wall thickness

@@ -17,13 +17,15 @@ class CellNominal:
     n_air: float = 1.0003
     n_acrylic: float = 1.49
     n_water: float = 1.333
-    # standard uncertainties of the three above, propagated into the volume's σ: the wall as
+    # standard uncertainties of the four above, propagated into the volume's σ: the wall as
     # measured at the tube's ends (a catalogue wall unmeasured is ± 5–10 %: say so here), a
     # handbook n_acrylic (cast PMMA grades 1.489–1.492 at 589 nm), n_water with the cell
-    # water's temperature known to ±1 °C (−0.0001 per °C) at the camera's light
+    # water's temperature known to ±1 °C (−0.0001 per °C) at the camera's light, n_air over the
+    # lab's temperature and pressure (1.00027–1.00030)
     wall_sigma_mm: float = 0.03
     n_acrylic_sigma: float = 0.001
     n_water_sigma: float = 0.0001
+    n_air_sigma: float = 0.00002
 
     def __post_init__(self) -> None:
         if not 0 < self.wall_mm < self.outer_radius_mm:
@@ -31,7 +33,7 @@ class CellNominal:
         for name in ("n_air", "n_acrylic", "n_water"):
             if not 1.0 <= getattr(self, name) < 3.0:
                 raise ValueError(f"{name} = {getattr(self, name)}: expected a refractive index in [1, 3)")
-        for name in ("wall_sigma_mm", "n_acrylic_sigma", "n_water_sigma"):
+        for name in ("wall_sigma_mm", "n_acrylic_sigma", "n_water_sigma", "n_air_sigma"):
             if not 0.0 <= getattr(self, name) < 1.0:
                 raise ValueError(f"{name} = {getattr(self, name)}: expected a standard uncertainty "
                                  "≥ 0 (and < 1)")
@@ -39,7 +41,7 @@ class CellNominal:
     def parameter_sigma(self) -> dict[str, float]:
         """Standard uncertainty of each refraction-model parameter (recon.rig_sensitivity)."""
         return {"wall_mm": self.wall_sigma_mm, "n_acrylic": self.n_acrylic_sigma,
-                "n_water": self.n_water_sigma}
+                "n_water": self.n_water_sigma, "n_air": self.n_air_sigma}
 
 
 @dataclass(frozen=True)

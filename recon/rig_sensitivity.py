@@ -3,8 +3,9 @@
 The triangulation holds the rig file's wall thickness (mm) and refractive indices fixed. A lab
 knows them to a tolerance only (a catalogue wall ± a few 0.01 mm, n_acrylic = 1.49 from a
 handbook where a grade may be 1.489–1.492, n_water with the cell's temperature), and every
-water point moves when they change: for the 6.5″ cell ≈ 0.01 % of the volume per 0.001 of
-n_acrylic, 0.13 % per mm of wall. The points' own σ cannot show this — it moves all points
+water point moves when they change: for the 6.5″ cell ≈ 0.006 % of the volume per 0.001 of
+n_acrylic, 0.1 % per 0.001 of n_water, 0.13 % per mm of wall, and even n_air matters (1.0003
+for 1.000277 moved the steel cylinder's volume +0.003 %). The points' own σ cannot show this — it moves all points
 together and leaves almost no residual — so it is propagated separately, from these
 sensitivities and the tolerances the rig file states (``CellNominal.*_sigma``).
 
@@ -25,7 +26,7 @@ from recon.cell import CellQuadric
 from recon.triangulate import _I3, _accumulate, _linearise
 
 # parameter → forward-difference step (its unit: mm for the wall, 1 for the indices)
-RIG_PARAMETERS = {"wall_mm": 0.05, "n_acrylic": 1e-3, "n_water": 1e-3}
+RIG_PARAMETERS = {"wall_mm": 0.05, "n_acrylic": 1e-3, "n_water": 1e-3, "n_air": 1e-4}
 
 
 class WallCheck(NamedTuple):

@@ -49,7 +49,8 @@ from recon.surface_basis import band_columns, design, search_band, uniform_knots
 from recon.surface_model import SurfaceModel
 from recon.targets import TargetLayout
 from recon.volume import faceted_volume, soil_mesh, soil_volume
-from recon.volume_sigma import jackknife_volume_sigma, point_volume_gradient, points_volume_sigma
+from recon.volume_sigma import (jackknife_volume_sigma, point_volume_gradient, points_volume_sigma,
+                                volume_gradient)
 
 __all__ = [
     "fit_surface", "SurfaceResult", "SurfaceModel", "EndFace", "MembraneTarget",
@@ -310,7 +311,7 @@ def fit_surface(points: dict[str, np.ndarray], layout: TargetLayout, specimen: S
     if auto_band:
         res_k = (rho - A @ sol)[keep]
         found, gain = search_band(A[keep], res_k, cho_factor(lhs), theta[keep], s[keep], R0 + t0,
-                                  (s_lo, s_hi), columns)
+                                  (s_lo, s_hi), columns, min_share=0.5 * band_accept)
         share = gain / max(float(res_k @ res_k), 1e-300)
         if share > band_accept and gain > len(res_k) * band_floor_mm ** 2:
             s0, gx, gy, w = found
@@ -343,13 +344,14 @@ def fit_surface(points: dict[str, np.ndarray], layout: TargetLayout, specimen: S
     resid.update(res_t)
 
     vol, z_sec, a_sec = soil_volume(model)
+    vgrad = volume_gradient(model, lhs.shape[0])      # ∂V/∂(unknowns), shared by the three
     jk_sigma = float("nan")
     if jackknife_folds > 1:
-        jk_sigma = jackknife_volume_sigma(model, A, rho, keep, lhs, rhs, jackknife_folds)
+        jk_sigma = jackknife_volume_sigma(model, A, rho, keep, lhs, rhs, jackknife_folds, vgrad)
     pts_sigma = float("nan")
     if sigma is not None:
-        pts_sigma = points_volume_sigma(model, mem, A, keep, lhs, theta, points, sigma, layout)
-    grad = point_volume_gradient(model, mem, A, keep, lhs, theta, points, layout)
+        pts_sigma = points_volume_sigma(model, mem, A, keep, lhs, theta, points, sigma, layout, vgrad)
+    grad = point_volume_gradient(model, mem, A, keep, lhs, theta, points, layout, vgrad)
     faceted = faceted_volume(points, layout, model)
     if fit_rms > 0.1:
         warnings.append(f"membrane points {fit_rms:.3f} mm RMS from the fitted surface "

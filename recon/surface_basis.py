@@ -189,19 +189,32 @@ def _column_seed(theta, s, res, columns, rho, s_range, w, tol_mm: float = 4.0):
 
 
 def search_band(A, res, lhs_factor, theta, s, rho, s_range, columns: int,
-                half_width_mm: float = 2.5, grid_seeds: int = 3):
+                half_width_mm: float = 2.5, grid_seeds: int = 3, min_share: float = 0.0,
+                polish: int = 1):
     """The shear band plane (s0, gx, gy) of a slip step of the given half width that most
     lowers the fit's objective, and that gain: Nelder–Mead on the full gain (``band_gains``)
     from the ``grid_seeds`` best planes of a coarse grid and from the vertical lines' consensus
     plane, the best kept (the gain's peak is narrow: ~1° of dip, 1 mm of height). Frame
     lengths mm (the plane s = s0 + gx x + gy y). The half width is not fitted: a narrow step
-    placed in a gap of the targets bends the surface there at no cost in residuals."""
+    placed in a gap of the targets bends the surface there at no cost in residuals.
+    ``min_share``: when no seed removes this share of the squared residuals, the best seed is
+    returned without polishing (the caller will not accept a band that weak: on 16 sets a
+    sheared specimen's best seed held ≥ 97 % of its final gain). ``polish``: how many of the
+    best seeds Nelder–Mead starts from."""
     from scipy.optimize import minimize
     w = half_width_mm
     seeds = _grid_seeds(A, res, lhs_factor, theta, s, rho, s_range, w, grid_seeds)
     col = _column_seed(theta, s, res, columns, rho, s_range, w)
     if col is not None:
         seeds.append(col)
+    if not seeds:
+        return (0.0, 0.0, 0.0, w), 0.0
+    g0 = band_gains(A, res, lhs_factor, theta, s, rho, np.array([[*x, w] for x in seeds]))
+    if g0.max() < min_share * float(res @ res):
+        k = int(np.argmax(g0))
+        return (float(seeds[k][0]), float(seeds[k][1]), float(seeds[k][2]), w), float(g0[k])
+    # polish the best seeds only: on 16 sets the best seed held 97–100 % of the final gain
+    seeds = [seeds[k] for k in np.argsort(g0)[::-1][:polish]]
 
     def neg(x):
         return -float(band_gains(A, res, lhs_factor, theta, s, rho, np.array([[*x, w]]))[0])

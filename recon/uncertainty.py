@@ -97,11 +97,12 @@ def point_sigma_factor(rms_px: np.ndarray, n_obs: np.ndarray, sigma0_px: float) 
 
 
 # Standard uncertainty (px) of a detection bias common to all sightings of a target kind, along
-# the image direction that moves a point radially (or axially): measured against the Fermat
-# projection of the truth on rendered sets (tests/benchmarks/bench_detector_bias.py): ArUco
-# marker corners (membrane and end rings) 0.0005–0.014 px, RMS 0.007 over 21 groups of 100–2900
-# sightings; a ChArUco sheet's X-corners −0.0002 … +0.0009 px over 4 sets.
-DETECTION_BIAS_PX = {"marker": 0.007, "corner": 0.001}
+# the image direction that moves a point radially: measured against the Fermat projection of the
+# truth on 7 rendered sets (tests/benchmarks/bench_detector_bias.py, steel and sheared sand, half
+# and quarter resolution): ArUco marker corners (membrane and end rings) −0.017 … +0.012 px, RMS
+# 0.0083 over 21 groups of 200–5000 sightings; a ChArUco sheet's X-corners −0.0008 … +0.0006 px
+# (RMS 0.0006, 3 sets; 0.001 taken).
+DETECTION_BIAS_PX = {"marker": 0.008, "corner": 0.001}
 
 
 def detection_bias_shift(cov: np.ndarray, n_obs: np.ndarray, sigma_px: float,

@@ -34,22 +34,23 @@ def volume_gradient(model: SurfaceModel, n_unknowns: int, nodes_per_interval: in
     return g if len(g) == n_unknowns else np.pad(g, (0, n_unknowns - len(g)))
 
 
-def _volume_sensitivities(model: SurfaceModel, A, keep, lhs) -> np.ndarray:
+def _volume_sensitivities(model: SurfaceModel, A, keep, lhs, grad=None) -> np.ndarray:
     """∂V/∂ρ_i (mm²) for every membrane point (0 where left out): V moves by this per mm of a
-    point's radius, through the least-squares solution sol = lhs⁻¹(Aᵀρ + …)."""
-    grad = volume_gradient(model, lhs.shape[0])
+    point's radius, through the least-squares solution sol = lhs⁻¹(Aᵀρ + …). ``grad``: the
+    ``volume_gradient`` if already computed."""
+    grad = volume_gradient(model, lhs.shape[0]) if grad is None else grad
     return np.where(keep, A @ np.linalg.solve(lhs, grad), 0.0)
 
 
 def point_volume_gradient(model: SurfaceModel, mem, A, keep, lhs, theta, points,
-                          layout: TargetLayout) -> dict[str, np.ndarray]:
+                          layout: TargetLayout, grad=None) -> dict[str, np.ndarray]:
     """∂V/∂X (mm², global) of every point the volume depends on, linearised about the fit:
     a membrane point through its radius (∂V/∂ρ_i along its radial direction), an end ring's
     marker through its face's height (∓ face area / markers, along the axis; spread over its
     four corners when they are in ``points``, the centre being their mean). The volume's
     response to any small shift of the points is then Σ ∂V/∂X_i · δX_i (shared errors: the rig
     file's refraction model, a detector's common bias)."""
-    g = _volume_sensitivities(model, A, keep, lhs)
+    g = _volume_sensitivities(model, A, keep, lhs, grad)
     er = np.cos(theta)[:, None] * model.e1 + np.sin(theta)[:, None] * model.e2
     grad = {t.key: g[i] * er[i] for i, t in enumerate(mem) if keep[i] and g[i] != 0.0}
     for ring, face, sign in ((layout.pedestal, model.bottom, -1.0), (layout.cap, model.top, 1.0)):
@@ -67,11 +68,11 @@ def point_volume_gradient(model: SurfaceModel, mem, A, keep, lhs, theta, points,
 
 
 def points_volume_sigma(model: SurfaceModel, mem, A, keep, lhs, theta, points, sigma,
-                        layout: TargetLayout) -> float:
+                        layout: TargetLayout, grad=None) -> float:
     """σ of the volume from independent point errors: Σ (∂V/∂ρ_i σ_ρ,i)² over the membrane
     points (σ_ρ their σ along the radial direction) plus, per end face, (face area · σ of the
     face's height) with the height the mean of the ring's marker centres along the axis."""
-    g = _volume_sensitivities(model, A, keep, lhs)
+    g = _volume_sensitivities(model, A, keep, lhs, grad)
     er = np.cos(theta)[:, None] * model.e1 + np.sin(theta)[:, None] * model.e2
     S = np.array([sigma.get(t.key, np.full(3, np.nan)) for t in mem], float)
     s_rho = np.sqrt(((er * S) ** 2).sum(1))
@@ -86,7 +87,8 @@ def points_volume_sigma(model: SurfaceModel, mem, A, keep, lhs, theta, points, s
     return float(np.sqrt(var))
 
 
-def jackknife_volume_sigma(model: SurfaceModel, A, rho, keep, lhs, rhs, folds: int) -> float:
+def jackknife_volume_sigma(model: SurfaceModel, A, rho, keep, lhs, rhs, folds: int,
+                           grad=None) -> float:
     """Grouped jackknife of the volume: √((K−1)/K Σ (V_k − V̄)²) over K refits, each without one
     fold of the kept membrane points (folds drawn by a fixed-seed permutation, so the figure is
     reproducible). Each refit downdates the final normal equations (end constraints, marker
@@ -97,7 +99,7 @@ def jackknife_volume_sigma(model: SurfaceModel, A, rho, keep, lhs, rhs, folds: i
     if K < 2:
         return float("nan")
     order = np.random.default_rng(len(idx)).permutation(idx)
-    grad = volume_gradient(model, lhs.shape[0])
+    grad = volume_gradient(model, lhs.shape[0]) if grad is None else grad
     sol = np.linalg.solve(lhs, rhs)
     dv = []
     for f in range(K):

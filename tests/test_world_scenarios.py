@@ -147,3 +147,24 @@ def test_a_cached_set_is_used_only_if_its_photos_are_the_scenarios(tmp_path):
         stamp_checked(noisier, 0.05, tmp_path)
     stamp_checked(sc, 0.05, tmp_path)
     render(sc, 0.05, tmp_path)
+
+
+def test_a_set_of_another_world_is_judged_only_when_the_difference_is_accepted(tmp_path):
+    """``--accept-world cell.wall_mm``: a set stamped with another wall is used (and the
+    difference returned); another layout is refused even then."""
+    import dataclasses
+    from tests.benchmarks.scenario_sets import StaleSet, check_stamp, write_stamp
+    from tests.benchmarks.scenarios import SCENARIOS
+    sc = SCENARIOS["steel_charuco_0"]
+    other_wall = dataclasses.replace(sc, world=dataclasses.replace(
+        sc.world, cell=dataclasses.replace(sc.world.cell, wall_mm=sc.world.cell.wall_mm + 0.02)))
+    write_stamp(other_wall, 0.5, tmp_path, "test")
+    with pytest.raises(StaleSet):
+        check_stamp(sc, 0.5, tmp_path)
+    diff = check_stamp(sc, 0.5, tmp_path, accept_world=("cell.wall_mm",))
+    assert len(diff) == 1 and diff[0].startswith("world.cell.wall_mm:")
+    other_layout = dataclasses.replace(other_wall, layout=dataclasses.replace(
+        sc.layout, dictionary="DICT_4X4_1000"))
+    write_stamp(other_layout, 0.5, tmp_path, "test")
+    with pytest.raises(StaleSet):
+        check_stamp(sc, 0.5, tmp_path, accept_world=("cell.wall_mm",))

@@ -54,7 +54,7 @@ import cv2  # noqa: E402
 
 from photosoil_lab.cmd_calibrate import check_camera_size, read_camera_file  # noqa: E402
 from tests.benchmarks.bench_recon import evaluate  # noqa: E402
-from tests.benchmarks.scenario_sets import StaleSet, clear, render, stamp_checked  # noqa: E402
+from tests.benchmarks.scenario_sets import StaleSet, check_stamp, clear, render, stamp_checked  # noqa: E402
 from tests.benchmarks.scenarios import SCENARIOS, Scenario  # noqa: E402
 
 LIMITS = {"charuco": (0.010, 0.02), "aruco": (0.030, 0.05)}   # membrane RMS mm, |volume| %
@@ -158,7 +158,13 @@ def main() -> int:
     ap.add_argument("--stamp", action="store_true",
                     help="stamp chosen sets rendered before stamps existed, after checking truth.json "
                          "and one re-rendered photo against the scenario; then exit")
+    ap.add_argument("--accept-world", default="",
+                    help="comma-separated world keys (e.g. cell.wall_mm) in which a cached set may "
+                         "differ from its scenario and still be judged, as a set of that other world "
+                         "(its row says so); for sets rendered before a world change, when there is "
+                         "no time to re-render")
     args = ap.parse_args()
+    accept = tuple(k for k in args.accept_world.split(",") if k)
     if args.rerender and args.stamp:
         ap.error("--rerender and --stamp: choose one")
     chosen = choose(args.only)
@@ -172,6 +178,7 @@ def main() -> int:
     for sc in chosen:
         scale = args.scale or sc.scale
         set_dir = args.out / f"{sc.name}_{scale:g}"
+        other: list[str] = []
         if args.rerender and (set_dir / "truth.json").exists():
             try:
                 render(sc, scale, set_dir)
@@ -186,7 +193,10 @@ def main() -> int:
                   f"{time.perf_counter() - t0:.0f} s", flush=True)
         else:
             try:
-                render(sc, scale, set_dir)    # cached: checks the stamp, refreshes the product's files
+                other = check_stamp(sc, scale, set_dir, accept)
+                if other:
+                    print(f"{sc.name}: judged as a set of another world: {'; '.join(other)}", flush=True)
+                render(sc, scale, set_dir, accept_world=accept)   # cached: refreshes the product's files
             except StaleSet as exc:
                 print(f"{sc.name}: STALE: {exc}", flush=True)
                 rows.append((sc, scale, None, f"STALE: {exc.short}"))
@@ -199,6 +209,8 @@ def main() -> int:
             check_camera_size(camera, first.shape[1], first.shape[0], str(set_dir / "camera.toml"))
             r = evaluate(set_dir, layout=set_dir / "targets.toml", rig=set_dir / "rig.geometry.toml",
                          camera=camera)
+            if other:
+                r["other_world"] = other
             rows.append((sc, scale, r, None))
             print(f"{sc.name}: volume {r['volume_err_pct']:+.4f} %, membrane RMS "
                   f"{1000 * r.get('membrane_rms_mm', float('nan')):.1f} µm "
@@ -212,6 +224,9 @@ def main() -> int:
     print("scenario benchmark (issue 3 limits: ChArUco membrane RMS ≤ 10 µm and volume ≤ 0.02 %; "
           "ArUco RMS ≤ 30 µm and volume ≤ 0.05 %; σ consistent within 2×)")
     print_table(rows)
+    for sc, _, r, _ in rows:
+        if r is not None and r.get("other_world"):
+            print(f"  {sc.name}: a set of another world than the scenario's now: {'; '.join(r['other_world'])}")
     notes = [(sc.name, r) for sc, _, r, _ in rows if r is not None and (r["warnings"] or r["dropped"])]
     for name, r in notes:
         for i, why in sorted(r["dropped"].items()):

@@ -67,8 +67,14 @@ def _differences(old, new, path: str = "", out: list | None = None) -> list[str]
     return out
 
 
-def check_stamp(scenario, scale: float, set_dir: Path) -> None:
-    """Raise ``StaleSet`` unless ``set_dir``'s stamp says its photos are the scenario's now."""
+def check_stamp(scenario, scale: float, set_dir: Path, accept_world: tuple[str, ...] = ()) -> list[str]:
+    """Raise ``StaleSet`` unless ``set_dir``'s stamp says its photos are the scenario's now.
+
+    ``accept_world``: world keys (e.g. ``cell.wall_mm``) in which the set may differ from the
+    scenario: such a set is a true photo set of a slightly other world (its truth.json is its
+    own) and the product's files (layout, nominal rig) do not depend on those keys, so it is
+    still judged; returns the differences so the caller can say so. Anything else that differs
+    (layout, procedure, scale, other world keys) still raises."""
     set_dir = Path(set_dir)
     path = set_dir / STAMP
     if not path.exists():
@@ -82,11 +88,15 @@ def check_stamp(scenario, scale: float, set_dir: Path) -> None:
     now = pixel_config(scenario, scale)
     if stamp.get("sha256") != pixel_hash(now):
         diff = _differences(stamp.get("config", {}), json.loads(json.dumps(now)))
+        allowed = tuple(f"world.{k}:" for k in accept_world)
+        if diff and allowed and all(d.startswith(allowed) for d in diff):
+            return diff
         shown = "; ".join(diff[:6]) + (f"; … ({len(diff)} in all)" if len(diff) > 6 else "")
         raise StaleSet(f"{set_dir}: its photos were rendered from another configuration of scenario "
                        f"{scenario.name} ({shown or 'hash differs'}); " + _rerender_hint(scenario, scale, set_dir),
                        f"rendered from another config ({diff[0] if diff else 'hash differs'}"
                        f"{f', +{len(diff) - 1}' if len(diff) > 1 else ''}; --rerender)")
+    return []
 
 
 def write_stamp(scenario, scale: float, set_dir: Path, how: str) -> Path:
@@ -98,7 +108,7 @@ def write_stamp(scenario, scale: float, set_dir: Path, how: str) -> Path:
     return path
 
 
-def render(scenario, scale: float, out_dir: Path, progress=None) -> Path:
+def render(scenario, scale: float, out_dir: Path, progress=None, accept_world: tuple[str, ...] = ()) -> Path:
     """Run the scenario's procedure in a fresh world and photograph it from every station into
     ``out_dir``, then stamp it; a set already there (``truth.json``) is checked, not rendered
     (``StaleSet`` if its stamp is not the scenario's). Writes the product's files either way."""
@@ -106,7 +116,7 @@ def render(scenario, scale: float, out_dir: Path, progress=None) -> Path:
     from tests.fakes.render import render_photo_set
     out_dir = Path(out_dir)
     if (out_dir / "truth.json").exists():
-        check_stamp(scenario, scale, out_dir)
+        check_stamp(scenario, scale, out_dir, accept_world)
         world = world_of(scenario)
     else:
         world = world_of(scenario)
