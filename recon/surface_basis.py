@@ -173,17 +173,14 @@ def _column_seed(theta, s, res, columns, rho, s_range, w, tol_mm: float = 4.0):
         return None
     th, sb, g = cols.T
     M = np.column_stack([np.ones_like(th), rho * np.cos(th), rho * np.sin(th)])
-    best, support = None, -1.0
-    for tri in combinations(range(len(th)), 3):
-        try:
-            x = np.linalg.solve(M[list(tri)], sb[list(tri)])
-        except np.linalg.LinAlgError:
-            continue
-        sup = float(g[np.abs(M @ x - sb) < tol_mm].sum())
-        if sup > support:
-            best, support = x, sup
-    if best is None:
+    tri = np.array(list(combinations(range(len(th)), 3)))
+    Mt = M[tri]                                                     # T × 3 × 3
+    solvable = np.abs(np.linalg.det(Mt)) > 1e-9 * np.abs(Mt).max(axis=(1, 2)) ** 3
+    if not solvable.any():
         return None
+    X = np.linalg.solve(Mt[solvable], sb[tri[solvable]][..., None])[..., 0]     # T' × 3
+    support = ((np.abs(X @ M.T - sb) < tol_mm) * g).sum(1)
+    best = X[int(np.argmax(support))]
     inl = np.abs(M @ best - sb) < tol_mm
     return np.linalg.lstsq(M[inl] * np.sqrt(g[inl])[:, None], sb[inl] * np.sqrt(g[inl]), rcond=None)[0]
 
