@@ -19,6 +19,8 @@ import numpy as np
 HW_MIN, HW_MAX = 1, 5        # half-width (px) of the windows across an edge
 EDGE_FIT_MAX_RMS_PX = 0.25   # an edge whose fit residual is worse is occluded or not an edge
 ROUGH_EDGE_FACTOR, ROUGH_EDGE_MIN_PX = 3.0, 0.06   # marker edge rms limit: × the image's median
+BENT_EDGE_F, BENT_EDGE_MIN_PX = 20.0, 0.015   # a marker edge a quartic follows better than
+#   this F, by more than this rms (px, in quadrature), is bent
 
 
 def _segment_linear_fit(seg, x, y, ok, n_seg):
@@ -276,3 +278,53 @@ def reject_rough(good, rms, median_px=None):
     if median_px is not None and np.isfinite(median_px):
         good &= rms <= max(ROUGH_EDGE_FACTOR * median_px, ROUGH_EDGE_MIN_PX)
     return good
+
+
+
+def _poly_fits(u, n, grp, n_grp, w, degrees):
+    """Per-group weighted least-squares polynomials n ≈ Σ c_d·u^d of each degree (sharing the
+    moments Σw·u^k); returns their coefficients (G, deg + 1) in the order of ``degrees``."""
+    top = max(degrees)
+    mom = np.stack([np.bincount(grp, w * u ** k, n_grp) for k in range(2 * top + 1)], -1)
+    rhs = np.stack([np.bincount(grp, w * n * u ** k, n_grp) for k in range(top + 1)], -1)
+    out = []
+    for deg in degrees:
+        k = np.arange(deg + 1)
+        A = mom[:, k[:, None] + k[None]]
+        A = A + np.eye(deg + 1) * (1e-9 * (np.einsum("gii->g", A) + 1.0))[:, None, None]
+        out.append(np.linalg.solve(A, rhs[:, :deg + 1, None])[..., 0])
+    return out
+
+
+def _poly_residual(u, n, grp, coef):
+    return n - np.einsum("ni,ni->n", u[:, None] ** np.arange(coef.shape[1]), coef[grp])
+
+
+def bend_f(p, grp, n_grp, origin, t_hat, n_hat, scale, min_pts=12, n_iter=3):
+    """F statistic of a quartic against a quadratic edge, per group: how much the two extra
+    terms explain over the noise, (ΔRSS / 2) / (RSS₄ / (n − 5)). The bowing of a marker edge on
+    the curved, refracted membrane is a quadratic; an edge that a shear band bends (an S across
+    the band) is not, and its quadratic's ends, the corners, are off by a fraction of the slip
+    although every view agrees on them. Samples are clipped as in ``fit_curves`` (3.5 sigma, on
+    the quartic's residuals). Groups with fewer than ``min_pts`` samples get 0.
+    Returns (F (G,), the rms the quartic removes, √(ΔRSS / n) (G,) px): on a sharp, low-noise
+    image a straight edge's pixel-level wiggles can be significant yet far too small to matter."""
+    q = p - origin[grp]
+    u = np.einsum("ij,ij->i", q, t_hat[grp]) / scale[grp]
+    n = np.einsum("ij,ij->i", q, n_hat[grp])
+    keep = np.ones(len(u), bool)
+    for _ in range(n_iter):
+        w = keep.astype(float)
+        r4 = _poly_residual(u, n, grp, _poly_fits(u, n, grp, n_grp, w, (4,))[0])
+        cnt = np.bincount(grp, w, n_grp)
+        sigma = 1.2533 * np.bincount(grp, w * np.abs(r4), n_grp) / np.maximum(cnt, 1.0)
+        keep = np.abs(r4) <= np.maximum(3.5 * sigma, 0.05)[grp]
+    w = keep.astype(float)
+    cnt = np.bincount(grp, w, n_grp)
+    c4, c2 = _poly_fits(u, n, grp, n_grp, w, (4, 2))
+    rss4 = np.bincount(grp, w * _poly_residual(u, n, grp, c4) ** 2, n_grp)
+    rss2 = np.bincount(grp, w * _poly_residual(u, n, grp, c2) ** 2, n_grp)
+    f = 0.5 * (rss2 - rss4) / np.maximum(rss4 / np.maximum(cnt - 5.0, 1.0), 1e-12)
+    excess = np.sqrt(np.maximum(rss2 - rss4, 0.0) / np.maximum(cnt, 1.0))
+    few = cnt < min_pts
+    return np.where(few, 0.0, f), np.where(few, 0.0, excess)

@@ -15,8 +15,9 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from recon.edge_fit import (HW_MAX, HW_MIN, QUAD, edge_points, fit_curves, frame, intersect,
-                            reject_rough, sample_segments)
+from recon.edge_fit import (BENT_EDGE_F, BENT_EDGE_MIN_PX, HW_MAX, HW_MIN, QUAD, bend_f,
+                            edge_points, fit_curves, frame, intersect, reject_rough,
+                            sample_segments)
 
 DETECT_MAX_SIDE_PX = 2600    # images with a longer side are detected at half size, refined at full
 
@@ -52,7 +53,9 @@ def refine_marker_corners(img: np.ndarray, corners: np.ndarray, bits: int,
     marker including the border (markerSize + 2); margin_bits: (M,) white margin round each marker
     in bits (≥ 1 assumed where unknown). Each edge is located in windows across it that stay
     inside the border ring and its margin, fitted with a quadratic (a line when short), and
-    adjacent edges are intersected. Returns (M, 4, 2); rows with NaN where an edge failed."""
+    adjacent edges are intersected. Edges much rougher than the image's others, or bent (a
+    quartic fits better than ``BENT_EDGE_F`` and by more than ``BENT_EDGE_MIN_PX``: a shear band
+    across the marker), fail. Returns (M, 4, 2); rows with NaN where an edge failed."""
     c = np.asarray(corners, float).reshape(-1, 4, 2)
     M = len(c)
     if M == 0:
@@ -81,6 +84,10 @@ def refine_marker_corners(img: np.ndarray, corners: np.ndarray, bits: int,
     curves, rms, _, _, good, _ = fit_curves(pts[ok], g, 4 * M, origin, t_hat, n_hat, scale,
                                             np.full(4 * M, QUAD))
     good = reject_rough(good, rms)      # a bent edge would put its corners off
+    # a shear band across the marker bends an edge into an S that a quadratic smooths over
+    # (consistently in every view, so no residual shows the corners' error): a quartic's F test
+    f, excess_px = bend_f(pts[ok], g, 4 * M, origin, t_hat, n_hat, scale)
+    good &= ~((f > BENT_EDGE_F) & (excess_px > BENT_EDGE_MIN_PX))
     p = intersect(a, curves.take(prev), curves)
     p[~(good[prev] & good)] = np.nan
     moved = np.linalg.norm(p - a, axis=1) > np.maximum(3.0, 0.15 * across_len.ravel())

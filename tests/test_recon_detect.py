@@ -273,6 +273,61 @@ def test_corners_next_to_a_shear_band_are_found_where_the_markers_are_lost():
     assert len(det.corner_ids) >= 19 and max(err.values()) < 0.05
 
 
+def _draw_sheared_markers(ids, tl_mm, marker_mm, H, size, band: _Band, ss: int = 4,
+                          blur_px: float = 0.6, noise_dn: float = 1.0) -> np.ndarray:
+    """DICT_5X5 markers (top-left corners ``tl_mm``, sheet mm) on white, the sheet sheared by
+    ``band`` and mapped by the homography H; area-sampled, blurred, noisy (8-bit)."""
+    d = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_5X5_1000)
+    n = int(d.markerSize) + 2
+    B = np.stack([cv2.aruco.generateImageMarker(d, int(i), n) > 127 for i in ids]).astype(float)
+    tl = np.asarray(tl_mm, float)
+    w, h = size
+    Hi = np.linalg.inv(H)
+    u = (np.arange(w * ss) + 0.5) / ss - 0.5
+    v = (np.arange(h * ss) + 0.5) / ss - 0.5
+    uu, vv = np.meshgrid(u, v)
+    p = np.stack([uu, vv, np.ones_like(uu)], -1) @ Hi.T
+    x, y = band.unshear(p[..., 0] / p[..., 2], p[..., 1] / p[..., 2])
+    val = np.ones_like(x)
+    for k in range(len(ids)):
+        bi = np.floor((x - tl[k, 0]) / (marker_mm / n)).astype(int)
+        bj = np.floor((y - tl[k, 1]) / (marker_mm / n)).astype(int)
+        inside = (bi >= 0) & (bi < n) & (bj >= 0) & (bj < n)
+        val[inside] = B[k, bj[inside], bi[inside]]
+    refl = val.reshape(h, ss, w, ss).mean((1, 3))
+    dn = cv2.GaussianBlur(20.0 + 200.0 * refl, (0, 0), blur_px)
+    dn += np.random.default_rng(1).normal(0.0, noise_dn, dn.shape)
+    return np.clip(np.rint(dn), 0, 255).astype(np.uint8)
+
+
+def test_marker_bent_by_a_shear_band_is_dropped():
+    """A row of 6 mm markers (~48 px, as membrane markers at half resolution); a shear band
+    (0.1 mm slip over ±2 mm) crosses the middle one, bending two of its edges into an S that
+    a quadratic smooths over: the old refinement kept it with corners 0.28 and 0.36 px off
+    (the same in every view, so no residual shows it). It must be dropped (the quartic's F
+    test); the markers beside the band keep corners within 0.05 px."""
+    from recon.markers import detect_markers_coarse, detector_parameters, refine_marker_corners
+    ids = [3, 17, 42]
+    marker_mm, ppm = 6.0, 8.0
+    tl = np.array([[0.0, 0.0], [10.0, 0.0], [20.0, 0.0]])
+    H = _homography(ppm, (40.0, 40.0), 0.0005 / ppm * 5, 7.0)
+    band = _Band((13.0, 3.0), (1.0, 0.3), 0.1, 2.0)
+    img = _draw_sheared_markers(ids, tl, marker_mm, H, (300, 160), band)
+    det = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_5X5_1000),
+                                  detector_parameters())
+    found, coarse = detect_markers_coarse(img, det)
+    assert sorted(found.tolist()) == ids
+    refined = refine_marker_corners(img, coarse, 7)
+    square = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], float) * marker_mm
+    for i, q in zip(found, refined):
+        k = ids.index(int(i))
+        truth = _apply(H, band.shear(tl[k] + square))
+        if k == 1:
+            assert not np.isfinite(q).all(), np.linalg.norm(q - truth, axis=1)
+        else:
+            assert np.isfinite(q).all() and np.linalg.norm(q - truth, axis=1).max() < 0.05
+
+
 # ----------------------------------------------------------------------------------------------
 # 2. Rendered photo sets (skipped without /tmp/ds)
 # ----------------------------------------------------------------------------------------------
