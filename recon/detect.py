@@ -21,7 +21,8 @@ import numpy as np
 
 from recon.charuco_corners import BoardGeometry, CornerStats, board_geometry, refine_charuco_corners
 from recon.markers import (DETECT_MAX_SIDE_PX, detect_markers_coarse, detector_parameters,
-                           diagonal_centres, refine_marker_corners)
+                           diagonal_centres, refine_marker_corners,
+                           refine_marker_corners_and_bends)
 from recon.observations import ImageDetections
 from recon.targets import TargetLayout
 
@@ -88,17 +89,23 @@ def detect_image(image: np.ndarray, layout: TargetLayout, image_index: int = 0) 
     single = ~np.isin(ids, dup)
     ids, coarse = ids[single], coarse[single]
     margin = np.array([info.margin_bits.get(int(i), 1.0) for i in ids])
-    refined = refine_marker_corners(gray, coarse, info.bits, margin)
-    fine = np.isfinite(refined).all((1, 2))
-    if (~fine).any():
-        warnings.append(f"{int((~fine).sum())} markers dropped: an edge fit failed or is not "
+    refined, bent = refine_marker_corners_and_bends(gray, coarse, info.bits, margin)
+    fitted = np.isfinite(refined).all((1, 2))
+    fine = fitted & ~bent
+    if (~fitted).any():
+        warnings.append(f"{int((~fitted).sum())} markers dropped: an edge fit failed or is not "
                         "smooth (occlusion, shear band, foreshortening) "
-                        f"(ids {', '.join(str(int(i)) for i in ids[~fine])})")
+                        f"(ids {', '.join(str(int(i)) for i in ids[~fitted])})")
+    if (fitted & bent).any():
+        warnings.append(f"{int((fitted & bent).sum())} markers dropped: an edge bends (shear "
+                        f"band?) (ids {', '.join(str(int(i)) for i in ids[fitted & bent])})")
     order = np.argsort(ids[fine], kind="stable")
     m_ids, m_corners = ids[fine][order], refined[fine][order]
     c_ids, c_pts = np.zeros(0, int), np.zeros((0, 2))
     if info.board is not None:
-        c_ids, c_pts, st = refine_charuco_corners(gray, info.board, dict(zip(m_ids, m_corners)))
+        # a bent marker's corners are off by a fraction of a pixel: good enough to predict from
+        c_ids, c_pts, st = refine_charuco_corners(gray, info.board,
+                                                  dict(zip(ids[fitted], refined[fitted])))
         if st.unreliable:
             warnings.append(f"{st.unreliable} of {st.predicted} board corners dropped: local "
                             "prediction unreliable (markers foreshortened or inconsistent)")

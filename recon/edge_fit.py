@@ -281,12 +281,20 @@ def reject_rough(good, rms, median_px=None):
 
 
 
-def _poly_fits(u, n, grp, n_grp, w, degrees):
-    """Per-group weighted least-squares polynomials n ≈ Σ c_d·u^d of each degree (sharing the
-    moments Σw·u^k); returns their coefficients (G, deg + 1) in the order of ``degrees``."""
+
+def _poly_fits(V, n, grp, n_grp, w, degrees):
+    """Per-group weighted least-squares polynomials n ≈ Σ c_d·u^d of each degree, from the
+    powers V = u^k (N, 2·max(degrees) + 1) (the degrees share the moments Σw·u^k); returns
+    their coefficients (G, deg + 1) in the order of ``degrees``."""
     top = max(degrees)
-    mom = np.stack([np.bincount(grp, w * u ** k, n_grp) for k in range(2 * top + 1)], -1)
-    rhs = np.stack([np.bincount(grp, w * n * u ** k, n_grp) for k in range(top + 1)], -1)
+    K = V.shape[1]
+    # grp is sorted: sums over each present group's run of rows
+    present, start = np.unique(grp, return_index=True)
+    mom = np.zeros((n_grp, K))
+    rhs = np.zeros((n_grp, K))
+    if len(grp):
+        mom[present] = np.add.reduceat(w[:, None] * V, start, axis=0)
+        rhs[present] = np.add.reduceat((w * n)[:, None] * V, start, axis=0)
     out = []
     for deg in degrees:
         k = np.arange(deg + 1)
@@ -296,9 +304,8 @@ def _poly_fits(u, n, grp, n_grp, w, degrees):
     return out
 
 
-def _poly_residual(u, n, grp, coef):
-    return n - np.einsum("ni,ni->n", u[:, None] ** np.arange(coef.shape[1]), coef[grp])
-
+def _poly_residual(V, n, grp, coef):
+    return n - np.einsum("ni,ni->n", V[:, :coef.shape[1]], coef[grp])
 
 def bend_f(p, grp, n_grp, origin, t_hat, n_hat, scale, min_pts=12, n_iter=3):
     """F statistic of a quartic against a quadratic edge, per group: how much the two extra
@@ -309,21 +316,27 @@ def bend_f(p, grp, n_grp, origin, t_hat, n_hat, scale, min_pts=12, n_iter=3):
     the quartic's residuals). Groups with fewer than ``min_pts`` samples get 0.
     Returns (F (G,), the rms the quartic removes, √(ΔRSS / n) (G,) px): on a sharp, low-noise
     image a straight edge's pixel-level wiggles can be significant yet far too small to matter."""
+    order = np.argsort(grp, kind="stable")
+    p, grp = p[order], grp[order]
     q = p - origin[grp]
     u = np.einsum("ij,ij->i", q, t_hat[grp]) / scale[grp]
     n = np.einsum("ij,ij->i", q, n_hat[grp])
+    V = np.cumprod(np.column_stack([np.ones_like(u)] + [u] * 8), axis=1)     # u^0 … u^8
     keep = np.ones(len(u), bool)
     for _ in range(n_iter):
         w = keep.astype(float)
-        r4 = _poly_residual(u, n, grp, _poly_fits(u, n, grp, n_grp, w, (4,))[0])
+        r4 = _poly_residual(V, n, grp, _poly_fits(V, n, grp, n_grp, w, (4,))[0])
         cnt = np.bincount(grp, w, n_grp)
         sigma = 1.2533 * np.bincount(grp, w * np.abs(r4), n_grp) / np.maximum(cnt, 1.0)
-        keep = np.abs(r4) <= np.maximum(3.5 * sigma, 0.05)[grp]
+        new_keep = np.abs(r4) <= np.maximum(3.5 * sigma, 0.05)[grp]
+        if np.array_equal(new_keep, keep):
+            break
+        keep = new_keep
     w = keep.astype(float)
     cnt = np.bincount(grp, w, n_grp)
-    c4, c2 = _poly_fits(u, n, grp, n_grp, w, (4, 2))
-    rss4 = np.bincount(grp, w * _poly_residual(u, n, grp, c4) ** 2, n_grp)
-    rss2 = np.bincount(grp, w * _poly_residual(u, n, grp, c2) ** 2, n_grp)
+    c4, c2 = _poly_fits(V, n, grp, n_grp, w, (4, 2))
+    rss4 = np.bincount(grp, w * _poly_residual(V, n, grp, c4) ** 2, n_grp)
+    rss2 = np.bincount(grp, w * _poly_residual(V, n, grp, c2) ** 2, n_grp)
     f = 0.5 * (rss2 - rss4) / np.maximum(rss4 / np.maximum(cnt - 5.0, 1.0), 1e-12)
     excess = np.sqrt(np.maximum(rss2 - rss4, 0.0) / np.maximum(cnt, 1.0))
     few = cnt < min_pts

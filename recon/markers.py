@@ -47,19 +47,28 @@ def detect_markers_coarse(img8: np.ndarray, detector, max_side_px: int = DETECT_
 
 def refine_marker_corners(img: np.ndarray, corners: np.ndarray, bits: int,
                           margin_bits: np.ndarray | None = None) -> np.ndarray:
+    """``refine_marker_corners_and_bends`` with the bent markers' rows NaN: (M, 4, 2)."""
+    p, bent = refine_marker_corners_and_bends(img, corners, bits, margin_bits)
+    p[bent] = np.nan
+    return p
+
+
+def refine_marker_corners_and_bends(img: np.ndarray, corners: np.ndarray, bits: int,
+                                    margin_bits: np.ndarray | None = None):
     """Sub-pixel marker corners from the four outer edges of each marker's black border.
 
     corners: (M, 4, 2) approximate corners (OpenCV order, within ~1 px); bits: cells across a
     marker including the border (markerSize + 2); margin_bits: (M,) white margin round each marker
     in bits (≥ 1 assumed where unknown). Each edge is located in windows across it that stay
     inside the border ring and its margin, fitted with a quadratic (a line when short), and
-    adjacent edges are intersected. Edges much rougher than the image's others, or bent (a
-    quartic fits better than ``BENT_EDGE_F`` and by more than ``BENT_EDGE_MIN_PX``: a shear band
-    across the marker), fail. Returns (M, 4, 2); rows with NaN where an edge failed."""
+    adjacent edges are intersected. Edges much rougher than the image's others fail. Returns
+    ((M, 4, 2) corners, NaN where an edge failed; (M,) bent: an edge that a quartic fits better
+    than ``BENT_EDGE_F`` and by more than ``BENT_EDGE_MIN_PX`` — a shear band across the marker
+    — whose corners are off although the edge fits; still good enough to predict from)."""
     c = np.asarray(corners, float).reshape(-1, 4, 2)
     M = len(c)
     if M == 0:
-        return c.copy()
+        return c.copy(), np.zeros(0, bool)
     margin = np.ones(M) if margin_bits is None else np.minimum(np.asarray(margin_bits, float), 1.0)
     a = c.reshape(-1, 2)                                   # edge k: corner k → corner k+1
     b = np.roll(c, -1, axis=1).reshape(-1, 2)
@@ -87,12 +96,12 @@ def refine_marker_corners(img: np.ndarray, corners: np.ndarray, bits: int,
     # a shear band across the marker bends an edge into an S that a quadratic smooths over
     # (consistently in every view, so no residual shows the corners' error): a quartic's F test
     f, excess_px = bend_f(pts[ok], g, 4 * M, origin, t_hat, n_hat, scale)
-    good &= ~((f > BENT_EDGE_F) & (excess_px > BENT_EDGE_MIN_PX))
+    bent = ((f > BENT_EDGE_F) & (excess_px > BENT_EDGE_MIN_PX)).reshape(M, 4).any(1)
     p = intersect(a, curves.take(prev), curves)
     p[~(good[prev] & good)] = np.nan
     moved = np.linalg.norm(p - a, axis=1) > np.maximum(3.0, 0.15 * across_len.ravel())
     p[moved] = np.nan
-    return p.reshape(M, 4, 2)
+    return p.reshape(M, 4, 2), bent
 
 
 def diagonal_centres(corners: np.ndarray) -> np.ndarray:
