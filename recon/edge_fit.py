@@ -307,6 +307,7 @@ def _poly_fits(V, n, grp, n_grp, w, degrees):
 def _poly_residual(V, n, grp, coef):
     return n - np.einsum("ni,ni->n", V[:, :coef.shape[1]], coef[grp])
 
+
 def bend_f(p, grp, n_grp, origin, t_hat, n_hat, scale, min_pts=12, n_iter=3):
     """F statistic of a quartic against a quadratic edge, per group: how much the two extra
     terms explain over the noise, (ΔRSS / 2) / (RSS₄ / (n − 5)). The bowing of a marker edge on
