@@ -235,8 +235,8 @@ def report(style: str, vol: dict, groups: dict, K: int) -> None:
           f"(K={K}: the scatter itself is uncertain by −{100 * (1 - lo1):.0f}/+{100 * (hi1 - 1):.0f} %)")
     print(f"  mean volume error {vol['mean_error_mm3']:+.1f} ± {vol['mean_error_se_mm3']:.1f} mm³ "
           f"({100 * vol['mean_error_mm3'] / V:+.4f} %) vs reported σ {vol['sigma_mm3']:.1f} mm³ "
-          f"(model part {vol['sigma_model_mm3']:.1f}: the fixed sampling error of this geometry, which "
-          f"repeats cannot show): error/σ {vol['mean_error_over_sigma']:+.2f}")
+          f"(model part {vol['sigma_model_mm3']:.1f}: the surface's sampling error, fixed for one geometry "
+          f"and one set of points, so repeats do not show it): error/σ {vol['mean_error_over_sigma']:+.2f}")
     print(f"  point scatter / reported σ — a correct σ gives per axis median {med1:.2f} (68 % of points "
           f"{lo1:.2f}–{hi1:.2f}), RMS 1.00; in 3D median {med3:.2f} ({lo3:.2f}–{hi3:.2f})")
     for name, g in groups.items():
@@ -260,6 +260,37 @@ def report(style: str, vol: dict, groups: dict, K: int) -> None:
         print("  (scatter ≪ σ but error ≈ σ: the points' σ, scaled by the sightings' residuals, also "
               "holds errors fixed for one geometry, e.g. each sighting's detection bias; repeats show "
               "only the noise share)")
+
+
+def in_and_out(runs: list[dict]) -> dict[str, dict]:
+    """Points resolved in some repeats only: mean volume with them minus without them (mm³). The
+    surface's sampling error changes with the set of points, so these move the volume too."""
+    out = {}
+    for k in sorted(set().union(*(r["points"] for r in runs))):
+        has = np.array([k in r["points"] for r in runs])
+        if 0 < has.sum() < len(runs):
+            V = np.array([r["volume_mm3"] for r in runs])
+            out[k] = {"repeats_with": int(has.sum()), "dV_mm3": float(V[has].mean() - V[~has].mean())}
+    return out
+
+
+def summarise(style: str, runs: list[dict], truth: dict, K: int) -> dict:
+    """Print one style's comparison; the entry for results.json."""
+    vol = volume_summary(runs, truth["soil_volume_mm3"])
+    table = point_table(runs)
+    groups = {name: group_summary(table, g, K) for name, g in GROUPS.items()}
+    report(style, vol, groups, K)
+    f = [r["marker_sigma_factor"] for r in runs]
+    print(f"  ring check factor on marker corners' σ (applied when > 1): {min(f):.2f}–{max(f):.2f}")
+    partial = in_and_out(runs)
+    if partial:
+        worst = sorted(partial.items(), key=lambda kv: -abs(kv[1]["dV_mm3"]))[:4]
+        print(f"  {len(partial)} points resolved in some repeats only (left out above); the volume with "
+              "them − without: " + ", ".join(f"{k} ({v['repeats_with']}/{K}) {v['dV_mm3']:+.1f} mm³"
+                                           for k, v in worst))
+    return {"volume": vol, "groups": groups, "points_in_some_repeats": partial,
+            "marker_sigma_factor": f, "bundle_rms_px": [r["bundle_rms_px"] for r in runs],
+            "warnings": sorted({w for r in runs for w in r["warnings"]}), "points": table}
 
 
 def main() -> int:
@@ -297,23 +328,10 @@ def main() -> int:
             print(f"  {style}: repeat {k + 1}/{K}: volume {err_pct:+.4f} %, "
                   f"{r['images_used']} images, {len(r['points'])} points "
                   f"({time.perf_counter() - t0:.0f} s)", flush=True)
-        vol = volume_summary(runs, truth["soil_volume_mm3"])
-        table = point_table(runs)
-        groups = {name: group_summary(table, g, K) for name, g in GROUPS.items()}
-        n_any = len(set().union(*(r["points"] for r in runs)))
-        report(style, vol, groups, K)
-        f = [r["marker_sigma_factor"] for r in runs]
-        print(f"  ring check factor on marker corners' σ (applied when > 1): {min(f):.2f}–{max(f):.2f}")
-        if n_any > len(table):
-            print(f"  ({n_any - len(table)} of {n_any} points were not resolved in every repeat: left out)")
+        entry = summarise(style, runs, truth, K)
         if product_stamp(style) != stamp:
             print(f"  WARNING: recon/ or the configs changed during the run: rerun ({style})")
-        results["styles"][style] = {
-            "product_stamp": stamp, "volume": vol, "groups": groups,
-            "points_not_in_every_repeat": n_any - len(table),
-            "marker_sigma_factor": [r["marker_sigma_factor"] for r in runs],
-            "bundle_rms_px": [r["bundle_rms_px"] for r in runs],
-            "warnings": sorted({w for r in runs for w in r["warnings"]}), "points": table}
+        results["styles"][style] = {"product_stamp": stamp, **entry}
     # one entry per scale and style: a run of another scale or style keeps the ones saved before
     path = args.out / "results.json"
     saved = json.loads(path.read_text()) if path.exists() else {}
