@@ -1,0 +1,99 @@
+"""Speed of a whole reconstruction against the floor measured in the same run.
+
+    .venv/bin/python tests/benchmarks/bench_speed.py [SET_DIR] [--runs 3]
+
+SET_DIR: a rendered photo set (default: the speed case, 48 full-resolution 4928×3264 JPEGs of
+the sheared sand with a ChArUco sheet, out/bench/charuco_1.0_jpeg, rendered by bench_recon.py
+--scale 1 --jpeg if missing). Each run, alternating so load drifts hit both alike:
+- floor: decode every image and detect its ArUco markers (OpenCV's detectMarkers, as the
+  product calls it) on a pool of 2 processes — what no reconstruction can avoid;
+- product: ``recon.io.detect_photo_set`` (decode, detect, sub-pixel markers and X-corners, the
+  same pool) then ``recon.pipeline.reconstruct`` (shipped configs, the truth camera).
+Prints per run and the medians: floor, product total, its after-detection part, total / floor
+(issue 3: total ≤ 15 s, ≤ 1.5 × the floor, after detection ≤ 2 s on this 2-core machine).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+from pathlib import Path
+
+for _v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_v, "1")
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))
+
+
+def _floor_one(args) -> int:
+    path, layout = args
+    import cv2
+    from recon.detect import _layout_info
+    from recon.io import read_gray
+    from recon.markers import detect_markers_coarse
+    cv2.setNumThreads(1)
+    ids, _ = detect_markers_coarse(read_gray(path), _layout_info(layout).detector)
+    return len(ids)
+
+
+def floor_s(paths, layout, pool) -> tuple[float, int]:
+    t0 = time.perf_counter()
+    n = sum(pool.map(_floor_one, [(p, layout) for p in paths], chunksize=1))
+    return time.perf_counter() - t0, n
+
+
+def product_s(paths, layout, rig, camera) -> tuple[float, float, float]:
+    from recon.io import detect_photo_set
+    from recon.pipeline import reconstruct
+    t0 = time.perf_counter()
+    reads = detect_photo_set(paths, layout, workers=2)
+    t1 = time.perf_counter()
+    rec = reconstruct([r.detections for r in reads if r.detections is not None], camera, layout, rig)
+    t2 = time.perf_counter()
+    return t2 - t0, t2 - t1, rec.surface.soil_volume_mm3
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("set_dir", nargs="?", type=Path, default=None)
+    ap.add_argument("--runs", type=int, default=3)
+    args = ap.parse_args()
+    from photosoil_lab.config import load_config
+    from recon.camera import CameraModel
+    from recon.io import list_images
+    from recon.rig import RigGeometry
+    from recon.targets import TargetLayout
+    set_dir = args.set_dir
+    if set_dir is None:
+        from tests.benchmarks.bench_recon import render_set
+        set_dir = render_set("charuco", 1.0, ROOT / "out" / "bench" / "charuco_1.0_jpeg", jpeg=True)
+    truth = json.loads((set_dir / "truth.json").read_text())
+    style = truth["layout"]["membrane_style"]
+    layout = load_config(ROOT / "config" / f"targets.{style}.toml", TargetLayout)
+    rig = load_config(ROOT / "config" / "rig.geometry.sim.toml", RigGeometry)
+    camera = CameraModel(**truth["camera"])
+    paths = list_images(set_dir)
+    print(f"{set_dir}: {len(paths)} images, {camera.width}×{camera.height}")
+    floors, totals, afters = [], [], []
+    with ProcessPoolExecutor(max_workers=2, mp_context=get_context("spawn")) as pool:
+        floor_s(paths[:2], layout, pool)                        # start the workers
+        for run in range(args.runs):
+            f, n = floor_s(paths, layout, pool)
+            total, after, v = product_s(paths, layout, rig, camera)
+            floors.append(f), totals.append(total), afters.append(after)
+            print(f"run {run + 1}: floor {f:.2f} s ({n} markers), product {total:.2f} s "
+                  f"(after detection {after:.2f} s), ratio {total / f:.2f}; volume error "
+                  f"{100 * (v / truth['soil_volume_mm3'] - 1):+.4f} %", flush=True)
+    mf, mt, ma = (statistics.median(x) for x in (floors, totals, afters))
+    print(f"median of {args.runs}: floor {mf:.2f} s, product {mt:.2f} s, after detection {ma:.2f} s, "
+          f"ratio {mt / mf:.2f}  (limits: 15 s, 1.5 ×, 2 s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
