@@ -37,8 +37,9 @@ REACH = 0.65                 # X-corner edges are sampled out to this fraction o
 SHORT_REACH, SHORTER_REACH = 0.3, 0.2   # the retry's two reaches (fractions of a square)
 REACH_AGREE_PX = 0.03        # the retry's two crossings must agree within this (px)
 NEIGHBOURS_MIN = 5           # measured neighbours (of 8) for a prediction from X-corners
-RETRY_ROUNDS = 1             # retry rounds (each from the neighbours found so far): a 2nd and
-                             # 3rd found 0–2 corners per full-size image for 1.2–1.6 s of 48
+RETRY_ROUNDS = 3             # retry rounds, each from the neighbours found so far: a chain of
+                             # corners along a band needs them (test_recon_detect); on rendered
+                             # sets rounds 2–3 find 0–2 corners per image, 1.2–1.6 s of 48 images
 
 
 @dataclass(frozen=True)
