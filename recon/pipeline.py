@@ -21,7 +21,7 @@ from recon.refraction import RefractiveIndices, pixel_rays, trace_into_water
 from recon.rig import RigGeometry
 from recon.surface import SurfaceModel, SurfaceResult, fit_surface
 from recon.targets import TargetLayout
-from recon.rig_sensitivity import RIG_PARAMETERS, WallCheck, rig_sensitivities
+from recon.rig_sensitivity import WallCheck, rig_sensitivities
 from recon.triangulate import ray_distance_triangulate, refine_through_cell
 from recon.uncertainty import (DETECTION_BIAS_PX, ScaleCheck, detection_bias_shift,
                                point_sigma_factor, pooled, ring_circle_check)
@@ -312,9 +312,8 @@ def reconstruct(detections: list[ImageDetections], camera: CameraModel, layout: 
     if options.refine:
         t = time.perf_counter()
         response = surf.volume_change
-        for name, h in RIG_PARAMETERS.items():
-            dX = sens.point_shift[name]
-            per_unit[name] = response({k: h * dX[key_index[k]] for k in corner_points}) / h
+        for name, dX in sens.point_shift.items():          # linear: dV/dp = ∂V/∂X · dX/dp
+            per_unit[name] = response({k: dX[key_index[k]] for k in corner_points})
         u = rig.cell.parameter_sigma()
         vol_sigma_rig = float(np.sqrt(sum((per_unit[k] * u[k]) ** 2 for k in per_unit)))
         if abs(wall.wall_mm - wall.nominal_mm) > max(options.wall_tol_mm, 5 * wall.sigma_mm):

@@ -140,14 +140,40 @@ WRONG_WALLS_MM = (8.0, 9.15, 10.15, 11.0)
 
 
 @pytest.fixture(scope="module")
-def wall_cases(photo_set, tmp_path_factory):
+def barrel_detections(photo_set):
+    """(layout, camera, detections) of the barrel set: one detection pass for the rig-file cases."""
+    d, _ = photo_set
+    layout = load_config(CONFIG / "targets.charuco.toml", TargetLayout)
+    camera, _ = read_camera_file(d / "camera.toml")
+    return layout, camera, [r.detections for r in detect_photo_set(list_images(d / "photos"), layout)]
+
+
+@pytest.mark.parametrize("key, step", [("n_acrylic", 0.002), ("n_water", 0.0005), ("wall_mm", 0.3)])
+def test_the_volume_moves_with_the_rig_file_as_its_reported_sensitivity_says(barrel_detections, key, step):
+    """The rig part of the volume's σ rests on dV/dp from one linearisation; here the whole
+    reconstruction is run again with the rig file's value changed and the volume's change
+    compared with what dV/dp predicts."""
+    from dataclasses import replace
+    layout, camera, detections = barrel_detections
+    rig = load_config(CONFIG / "rig.geometry.sim.toml", RigGeometry)
+    base = reconstruct_detections(detections, camera, layout, rig, ReconOptions())
+    moved_rig = replace(rig, cell=replace(rig.cell, **{key: getattr(rig.cell, key) + step}))
+    moved = reconstruct_detections(detections, camera, layout, moved_rig, ReconOptions())
+    dv = moved.surface.soil_volume_mm3 - base.surface.soil_volume_mm3
+    predicted = base.volume_per_rig_unit[key] * step
+    print(f"\n{key} + {step}: volume {dv:+.1f} mm³, predicted {predicted:+.1f} mm³ "
+          f"(rig σ {base.volume_sigma_rig_mm3:.1f} mm³ of {base.volume_sigma_mm3:.1f})")
+    assert abs(dv) > 3 * base.volume_sigma_points_mm3          # the change is not noise …
+    assert predicted == pytest.approx(dv, rel=0.15)            # … and dV/dp foresaw it
+
+
+@pytest.fixture(scope="module")
+def wall_cases(photo_set, barrel_detections, tmp_path_factory):
     """wall_mm → (volume error, pedestal and cap ring radius − nominal (mm), warnings): the barrel
     set reconstructed with only ``[cell] wall_mm`` of the rig file changed (one detection pass;
     the warnings are those ``photosoil reconstruct`` writes into the result)."""
     d, truth = photo_set
-    layout = load_config(CONFIG / "targets.charuco.toml", TargetLayout)
-    camera, _ = read_camera_file(d / "camera.toml")
-    detections = [r.detections for r in detect_photo_set(list_images(d / "photos"), layout)]
+    layout, camera, detections = barrel_detections
     text = (CONFIG / "rig.geometry.sim.toml").read_text()
     line = f"wall_mm = {NOMINAL_WALL_MM} "
     assert line in text
