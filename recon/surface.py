@@ -344,14 +344,12 @@ def fit_surface(points: dict[str, np.ndarray], layout: TargetLayout, specimen: S
     resid.update(res_t)
 
     vol, z_sec, a_sec = soil_volume(model)
-    vgrad = volume_gradient(model, lhs.shape[0])      # ∂V/∂(unknowns), shared by the three
+    vgrad = volume_gradient(model, lhs.shape[0])      # ∂V/∂(unknowns), shared by both
     jk_sigma = float("nan")
     if jackknife_folds > 1:
         jk_sigma = jackknife_volume_sigma(model, A, rho, keep, lhs, rhs, jackknife_folds, vgrad)
-    pts_sigma = float("nan")
-    if sigma is not None:
-        pts_sigma = points_volume_sigma(model, mem, A, keep, lhs, theta, points, sigma, layout, vgrad)
     grad = point_volume_gradient(model, mem, A, keep, lhs, theta, points, layout, vgrad)
+    pts_sigma = float("nan") if sigma is None else points_volume_sigma(grad, sigma)
     faceted = faceted_volume(points, layout, model)
     if fit_rms > 0.1:
         warnings.append(f"membrane points {fit_rms:.3f} mm RMS from the fitted surface "

@@ -67,23 +67,16 @@ def point_volume_gradient(model: SurfaceModel, mem, A, keep, lhs, theta, points,
     return grad
 
 
-def points_volume_sigma(model: SurfaceModel, mem, A, keep, lhs, theta, points, sigma,
-                        layout: TargetLayout, grad=None) -> float:
-    """σ of the volume from independent point errors: Σ (∂V/∂ρ_i σ_ρ,i)² over the membrane
-    points (σ_ρ their σ along the radial direction) plus, per end face, (face area · σ of the
-    face's height) with the height the mean of the ring's marker centres along the axis."""
-    g = _volume_sensitivities(model, A, keep, lhs, grad)
-    er = np.cos(theta)[:, None] * model.e1 + np.sin(theta)[:, None] * model.e2
-    S = np.array([sigma.get(t.key, np.full(3, np.nan)) for t in mem], float)
-    s_rho = np.sqrt(((er * S) ** 2).sum(1))
-    var = float(np.sum(np.where(np.isfinite(s_rho), g * s_rho, 0.0) ** 2))
-    for ring, face in ((layout.pedestal, model.bottom), (layout.cap, model.top)):
-        keys = [f"marker:{i}" for i in ring.ids if f"marker:{i}" in points and f"marker:{i}" in sigma]
-        if not keys or not face.measured:
-            continue
-        s_ax = np.sqrt((((np.array([sigma[k] for k in keys]) * model.axis_dir) ** 2).sum(1)))
-        area = np.pi * (face.ring_radius_mm - model.t0_mm) ** 2
-        var += (area * float(np.sqrt(np.sum(s_ax ** 2))) / len(keys)) ** 2
+def points_volume_sigma(gradient: dict[str, np.ndarray], sigma: dict[str, np.ndarray]) -> float:
+    """σ of the volume from independent point errors: √Σ_i Σ_axes (∂V/∂X_i · σ_i)² over the points
+    of ``point_volume_gradient`` that have a σ (mm per global axis): a membrane point through its
+    radius, an end ring's markers through their face's height (the mean of their centres along
+    the axis; a centre's σ from its four corners' gives the same figure)."""
+    var = 0.0
+    for k, g in gradient.items():
+        s = sigma.get(k)
+        if s is not None and np.all(np.isfinite(s)):
+            var += float(np.sum((g * np.asarray(s, float)) ** 2))
     return float(np.sqrt(var))
 
 
