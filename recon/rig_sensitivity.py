@@ -23,7 +23,7 @@ import numpy as np
 
 from recon.camera import CameraModel, Pose
 from recon.cell import CellQuadric
-from recon.triangulate import _I3, _accumulate, _linearise
+from recon.triangulate import accumulate_normals, linearise
 
 # parameter → forward-difference step (its unit: mm for the wall, 1 for the indices)
 RIG_PARAMETERS = {"wall_mm": 0.05, "n_acrylic": 1e-3, "n_water": 1e-3, "n_air": 1e-4}
@@ -65,20 +65,20 @@ def rig_sensitivities(points: np.ndarray, image_index: np.ndarray, point_index: 
     uv = np.asarray(uv, float)
     Rs = np.stack([np.asarray(p.R, float) for p in poses])[img]
     Cs = np.stack([np.asarray(p.centre, float) for p in poses])[img]
-    r, J, valid, dirs = _linearise(X[pidx], uv, camera, Rs, Cs, cell, ns, None)
+    r, J, valid, dirs = linearise(X[pidx], uv, camera, Rs, Cs, cell, ns, None)
     use = valid & np.all(np.isfinite(uv), 1)
     r_p = {}
     for name, h in RIG_PARAMETERS.items():
         c_h, ns_h = _perturbed(cell, ns, name, h)
-        r_h, _, valid_h, _ = _linearise(X[pidx], uv, camera, Rs, Cs, c_h, ns_h, dirs)
+        r_h, _, valid_h, _ = linearise(X[pidx], uv, camera, Rs, Cs, c_h, ns_h, dirs)
         use &= valid_h
         r_p[name] = (r_h - r) / h                                       # (M, 2) px per unit
     r0 = np.where(use[:, None], r, 0.0)
     J0 = np.where(use[:, None, None], J, 0.0)
     P = len(X)
-    Hpp, gp, n = _accumulate(J0, r0, use.astype(float), pidx, P)
+    Hpp, gp, n = accumulate_normals(J0, r0, use.astype(float), pidx, P)
     ok = (n >= 3) & np.all(np.isfinite(X), 1)
-    Hinv = np.linalg.inv(np.where(ok[:, None, None], Hpp, _I3))
+    Hinv = np.linalg.inv(np.where(ok[:, None, None], Hpp, np.eye(3)))
     gp[~ok] = 0.0
     shift, Hpw_wall, Jw = {}, None, None
     for name, Jp in r_p.items():

@@ -159,7 +159,7 @@ def refine_through_cell(points0: np.ndarray, image_index: np.ndarray, point_inde
     converged = False
     h_cell = 1e-4 * _param_scales(cell)
     for n_iter in range(1, max_iterations + 1):
-        r, J, valid, dirs = _linearise(X[pidx], uv, camera, Rs, Cs, cur_cell, ns, dirs)
+        r, J, valid, dirs = linearise(X[pidx], uv, camera, Rs, Cs, cur_cell, ns, dirs)
         use = valid & obs_ok & np.all(np.isfinite(X[pidx]), 1)
         w = np.ones(M)
         if huber_px is not None:
@@ -168,7 +168,7 @@ def refine_through_cell(points0: np.ndarray, image_index: np.ndarray, point_inde
         w = np.where(use, w, 0.0)
         r0 = np.where(use[:, None], r, 0.0)
         J0 = np.where(use[:, None, None], J, 0.0)
-        Hpp, gp, n_obs = _accumulate(J0, r0, w, pidx, P)
+        Hpp, gp, n_obs = accumulate_normals(J0, r0, w, pidx, P)
         ok = (n_obs >= min_rays) & np.all(np.isfinite(X), 1)
         Hpp_ok = np.where(ok[:, None, None], Hpp, _I3)
         Hinv = np.linalg.inv(Hpp_ok)
@@ -205,11 +205,11 @@ def refine_through_cell(points0: np.ndarray, image_index: np.ndarray, point_inde
             converged = True
             break
     # final residuals, covariance
-    r, J, valid, dirs = _linearise(X[pidx], uv, camera, Rs, Cs, cur_cell, ns, dirs)
+    r, J, valid, dirs = linearise(X[pidx], uv, camera, Rs, Cs, cur_cell, ns, dirs)
     use = valid & obs_ok & np.all(np.isfinite(X[pidx]), 1)
     r0 = np.where(use[:, None], r, 0.0)
     J0 = np.where(use[:, None, None], J, 0.0)
-    Hpp, _, n_obs = _accumulate(J0, r0, np.where(use, 1.0, 0.0), pidx, P)
+    Hpp, _, n_obs = accumulate_normals(J0, r0, np.where(use, 1.0, 0.0), pidx, P)
     ok = (n_obs >= min_rays) & np.all(np.isfinite(X), 1)
     e2 = (r0 * r0).sum(1)
     ssq = np.bincount(pidx, weights=e2, minlength=P)
@@ -260,7 +260,7 @@ def _param_scales(cell: CellQuadric) -> np.ndarray:
     return np.array([2 * r / L ** 2, 2 * r / L, 2 * r, 1.0, 1.0, 1.0 / L, 1.0 / L])
 
 
-def _linearise(Xo, uv, camera, Rs, Cs, cell, ns, dirs0):
+def linearise(Xo, uv, camera, Rs, Cs, cell, ns, dirs0):
     """Residuals (M, 2) px, d(residual)/d(point) (M, 2, 3), valid (M,), in-air directions."""
     good = np.all(np.isfinite(Xo), 1)
     d0 = None
@@ -276,7 +276,8 @@ def _linearise(Xo, uv, camera, Rs, Cs, cell, ns, dirs0):
     return pix - uv, J, valid, dirs
 
 
-def _accumulate(J, r, w, pidx, P):
+def accumulate_normals(J, r, w, pidx, P):
+    """Per-point normal equations of weighted sightings: (P, 3, 3) Σ wJᵀJ, (P, 3) Σ wJᵀr, counts."""
     Hpp = np.zeros((P, 3, 3))
     gp = np.zeros((P, 3))
     np.add.at(Hpp, pidx, w[:, None, None] * np.einsum("mki,mkj->mij", J, J))
