@@ -1,0 +1,408 @@
+"""Compiled inner loops of ``recon.edge_fit``: edge windows across edges, robust edge curves.
+
+The refinement of one full-resolution image touches ~40 000 edge samples in a few thousand
+small groups; as numpy array expressions that is hundreds of calls per group pass, and the
+per-call cost (not the arithmetic) set the detector's speed. These loops do the same
+arithmetic once per sample, compiled by numba (``cache=True``: compiled once per machine, into
+``__pycache__``). ``recon.edge_fit`` keeps the documented interfaces; this module holds only
+the loops, with the same inputs and outputs as the array code they replace
+(``tests/test_edge_kernels.py`` checks them against a numpy transcription).
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True, nogil=True)
+def _segment_linear_fit(seg, x, y, ok, n_seg, out):
+    """Per segment least-squares line y ≈ a + b·x over the ``ok`` samples, evaluated at x."""
+    n = len(seg)
+    sw = np.zeros(n_seg)
+    sx = np.zeros(n_seg)
+    sy = np.zeros(n_seg)
+    for i in range(n):
+        if ok[i]:
+            g = seg[i]
+            sw[g] += 1.0
+            sx[g] += x[i]
+            sy[g] += y[i]
+    for g in range(n_seg):
+        c = max(sw[g], 1.0)
+        sx[g] /= c
+        sy[g] /= c
+    sxx = np.zeros(n_seg)
+    sxy = np.zeros(n_seg)
+    for i in range(n):
+        if ok[i]:
+            g = seg[i]
+            dx = x[i] - sx[g]
+            sxx[g] += dx * dx
+            sxy[g] += dx * (y[i] - sy[g])
+    for i in range(n):
+        g = seg[i]
+        slope = sxy[g] / sxx[g] if (sw[g] > 3.0 and sxx[g] > 0.0) else 0.0
+        out[i] = sy[g] + slope * (x[i] - sx[g])
+
+
+@njit(cache=True, nogil=True)
+def edge_windows(flat, H, W, horiz, st, c0, dark_high, seg, n_seg, hw, drift):
+    """``recon.edge_fit._edge_windows`` for one half-width ``hw``: edge positions across
+    ``2·hw + 1``-pixel windows (flat: the image's pixels, row-major). Returns (e, ok)."""
+    N = len(st)
+    L = 2 * hw + 1
+    k = min(max(hw - 1, 1), 3)
+    size = H * W
+    prof = np.zeros((N, L), np.float32)
+    inside = np.zeros(N, np.bool_)
+    ci = np.empty(N, np.int64)
+    e = c0.copy()
+    ok = np.zeros(N, np.bool_)
+    redo = np.ones(N, np.bool_)
+    dark_m = np.empty(N)
+    light_m = np.empty(N)
+    dark = np.empty(N)
+    light = np.empty(N)
+    contrast = np.empty(N)
+    x = st.astype(np.float64)
+    for i in range(N):
+        ci[i] = np.int64(np.rint(c0[i]))
+    for _ in range(4):
+        for i in range(N):
+            if not redo[i]:
+                continue
+            n_ac = H if horiz[i] else W
+            n_ax = W if horiz[i] else H
+            sgn = 1 if dark_high[i] else -1
+            stride = W if horiz[i] else 1
+            base = st[i] if horiz[i] else st[i] * W
+            c = ci[i]
+            ins = st[i] >= 0 and st[i] < n_ax and c - hw >= 0 and c + hw < n_ac
+            inside[i] = ins
+            if not ins:
+                c = min(max(c, hw), n_ac - 1 - hw)
+            first = base + (c + sgn * hw) * stride
+            step = stride * sgn
+            for j in range(L):
+                idx = min(max(first - step * j, 0), size - 1)
+                prof[i, j] = flat[idx]
+            sd = np.float32(0.0)
+            sl = np.float32(0.0)
+            for j in range(k):
+                sd += prof[i, j]
+                sl += prof[i, L - k + j]
+            dark_m[i] = sd / np.float32(k)
+            light_m[i] = sl / np.float32(k)
+        _segment_linear_fit(seg, x, dark_m, inside, n_seg, dark)
+        _segment_linear_fit(seg, x, light_m, inside, n_seg, light)
+        sc = np.zeros(n_seg)
+        nc = np.zeros(n_seg)
+        for i in range(N):
+            contrast[i] = light[i] - dark[i]
+            if inside[i]:
+                sc[seg[i]] += contrast[i]
+                nc[seg[i]] += 1.0
+        any_moved = False
+        for i in range(N):
+            cst = max(contrast[i], 1e-6)
+            f_dark = 0.0
+            for j in range(L):
+                f_dark += min(max((light[i] - prof[i, j]) / cst, -0.5), 1.5)
+            sgn = 1 if dark_high[i] else -1
+            e[i] = ci[i] + sgn * (hw + 0.5 - f_dark)
+            g = seg[i]
+            ok[i] = (inside[i] and contrast[i] > 0.3 * (sc[g] / max(nc[g], 1.0))
+                     and abs(e[i] - c0[i]) <= drift)
+            new_ci = np.int64(np.rint(e[i])) if ok[i] else ci[i]
+            redo[i] = new_ci != ci[i]
+            if redo[i]:
+                any_moved = True
+            ci[i] = new_ci
+        if not any_moved:
+            break
+    return e, ok
+
+
+@njit(cache=True, nogil=True)
+def _solve(A, b):
+    """x with A x = b (small dense system, Gaussian elimination with partial pivoting)."""
+    n = len(b)
+    M = A.copy()
+    x = b.copy()
+    for c in range(n):
+        p = c
+        for r in range(c + 1, n):
+            if abs(M[r, c]) > abs(M[p, c]):
+                p = r
+        if p != c:
+            for j in range(n):
+                M[c, j], M[p, j] = M[p, j], M[c, j]
+            x[c], x[p] = x[p], x[c]
+        d = M[c, c]
+        for r in range(c + 1, n):
+            f = M[r, c] / d
+            if f != 0.0:
+                for j in range(c, n):
+                    M[r, j] -= f * M[c, j]
+                x[r] -= f * x[c]
+    for c in range(n - 1, -1, -1):
+        s = x[c]
+        for j in range(c + 1, n):
+            s -= M[c, j] * x[j]
+        x[c] = s / M[c, c]
+    return x
+
+
+@njit(cache=True, nogil=True)
+def _basis_row(u, out):
+    up = u if u > 0.0 else 0.0
+    out[0] = 1.0
+    out[1] = u
+    out[2] = u * u
+    out[3] = up
+    out[4] = up * u
+
+
+@njit(cache=True, nogil=True)
+def fit_groups(u, n, grp, n_grp, cols, min_pts, n_iter, max_rms):
+    """The robust per-group least squares of ``recon.edge_fit.fit_curves``: n ≈ coef·basis(u)
+    over the group's active columns ``cols`` (G, 5), 3.5-sigma clipping (sigma from the mean
+    absolute residual), ``n_iter`` clipping passes at most.
+    Returns (coef (G, 5), rms, rss, cnt, good, cov (G, 5, 5))."""
+    N = len(u)
+    phi = np.empty((N, 5))
+    for i in range(N):
+        _basis_row(u[i], phi[i])
+    total = np.zeros(n_grp)
+    for i in range(N):
+        total[grp[i]] += 1.0
+    ncol = np.zeros(n_grp)
+    for g in range(n_grp):
+        for c in range(5):
+            if cols[g, c]:
+                ncol[g] += 1.0
+    keep = np.ones(N, np.bool_)
+    A = np.zeros((n_grp, 5, 5))
+    b = np.zeros((n_grp, 5))
+    coef = np.zeros((n_grp, 5))
+    cnt = np.zeros(n_grp)
+    weak = np.zeros(n_grp, np.bool_)
+    r = np.zeros(N)
+    for it in range(n_iter + 1):
+        A[:] = 0.0
+        b[:] = 0.0
+        cnt[:] = 0.0
+        for i in range(N):
+            if not keep[i]:
+                continue
+            g = grp[i]
+            cnt[g] += 1.0
+            for a_ in range(5):
+                pa = phi[i, a_]
+                b[g, a_] += n[i] * pa
+                for c in range(a_, 5):
+                    A[g, a_, c] += pa * phi[i, c]
+        for g in range(n_grp):
+            for a_ in range(5):
+                for c in range(a_ + 1, 5):
+                    A[g, c, a_] = A[g, a_, c]
+            for a_ in range(5):
+                for c in range(5):
+                    if not (cols[g, a_] and cols[g, c]):
+                        A[g, a_, c] = 0.0
+                if not cols[g, a_]:
+                    A[g, a_, a_] = 1.0
+                    b[g, a_] = 0.0
+            weak[g] = cnt[g] < max(ncol[g] + 1.0, float(min_pts))
+            if weak[g]:
+                A[g] = 0.0
+                b[g] = 0.0
+                for a_ in range(5):
+                    A[g, a_, a_] = 1.0
+            tr = 0.0
+            for a_ in range(5):
+                tr += A[g, a_, a_]
+            ridge = 1e-9 * (tr + 1.0)
+            for a_ in range(5):
+                A[g, a_, a_] += ridge
+            coef[g] = _solve(A[g], b[g])
+        for i in range(N):
+            g = grp[i]
+            s = 0.0
+            for a_ in range(5):
+                s += phi[i, a_] * coef[g, a_]
+            r[i] = n[i] - s
+        if it == n_iter:
+            break
+        sabs = np.zeros(n_grp)
+        for i in range(N):
+            if keep[i]:
+                sabs[grp[i]] += abs(r[i])
+        changed = False
+        for i in range(N):
+            g = grp[i]
+            sigma = 1.2533 * sabs[g] / max(cnt[g], 1.0)
+            k_new = abs(r[i]) <= max(3.5 * sigma, 0.05)
+            if k_new != keep[i]:
+                changed = True
+            keep[i] = k_new
+        if not changed:
+            break
+    cnt[:] = 0.0
+    rss = np.zeros(n_grp)
+    for i in range(N):
+        if keep[i]:
+            cnt[grp[i]] += 1.0
+            rss[grp[i]] += r[i] * r[i]
+    rms = np.empty(n_grp)
+    good = np.empty(n_grp, np.bool_)
+    cov = np.zeros((n_grp, 5, 5))
+    eye = np.eye(5)
+    for g in range(n_grp):
+        rms[g] = np.sqrt(rss[g] / max(cnt[g], 1.0))
+        good[g] = (cnt[g] >= min_pts and cnt[g] >= 0.6 * total[g] and rms[g] <= max_rms
+                   and not weak[g])
+        dof = max(cnt[g] - ncol[g], 1.0)
+        for c in range(5):
+            col = _solve(A[g], eye[c])      # A is symmetric: row c of the inverse
+            if not cols[g, c]:
+                continue
+            for a_ in range(5):
+                if cols[g, a_]:
+                    cov[g, c, a_] = col[a_] * rss[g] / dof
+    return coef, rms, rss, cnt, good, cov
+
+
+@njit(cache=True, nogil=True)
+def _curve_residual(px, py, o, t, nh, scale, split, coef):
+    """Offset of (px, py) across one curve and its gradient (``Curves.residual``, one row)."""
+    qx, qy = px - o[0], py - o[1]
+    u = (qx * t[0] + qy * t[1]) / scale - split
+    up = u if u > 0.0 else 0.0
+    pos = 1.0 if u > 0.0 else 0.0
+    f = (qx * nh[0] + qy * nh[1]) - (coef[0] + coef[1] * u + coef[2] * u * u + coef[3] * up
+                                      + coef[4] * up * u)
+    dn = (coef[1] + 2.0 * u * coef[2] + pos * coef[3] + 2.0 * u * pos * coef[4]) / scale
+    return f, nh[0] - dn * t[0], nh[1] - dn * t[1]
+
+
+@njit(cache=True, nogil=True)
+def intersect_curves(p0, o1, t1, n1, s1, sp1, c1, o2, t2, n2, s2, sp2, c2, n_iter):
+    """``recon.edge_fit.intersect``: Newton iterations from p0 (G, 2) for the crossing of
+    curve 1 and curve 2 of each row, all rows until every step is below 1e-7 px (or NaN:
+    parallel curves)."""
+    G = len(p0)
+    p = p0.copy()
+    for _ in range(n_iter):
+        done = True
+        for g in range(G):
+            f0, g0x, g0y = _curve_residual(p[g, 0], p[g, 1], o1[g], t1[g], n1[g], s1[g], sp1[g],
+                                           c1[g])
+            f1, g1x, g1y = _curve_residual(p[g, 0], p[g, 1], o2[g], t2[g], n2[g], s2[g], sp2[g],
+                                           c2[g])
+            det = g0x * g1y - g0y * g1x
+            if abs(det) > 1e-6:
+                sx = -(g1y * f0 - g0y * f1) / det
+                sy = -(-g1x * f0 + g0x * f1) / det
+            else:
+                sx = np.nan
+                sy = np.nan
+            p[g, 0] += sx
+            p[g, 1] += sy
+            if np.isfinite(sx) and abs(sx) >= 1e-7:
+                done = False
+            if np.isfinite(sy) and abs(sy) >= 1e-7:
+                done = False
+        if done:
+            break
+    return p
+
+
+@njit(cache=True, nogil=True)
+def _poly_fit(mom, rhs, deg):
+    """Least-squares polynomial of degree ``deg`` from its moments Σw·u^k, Σw·n·u^k."""
+    m = deg + 1
+    A = np.empty((m, m))
+    tr = 0.0
+    for i in range(m):
+        for j in range(m):
+            A[i, j] = mom[i + j]
+        tr += A[i, i]
+    for i in range(m):
+        A[i, i] += 1e-9 * (tr + 1.0)
+    return _solve(A, rhs[:m].copy())
+
+
+@njit(cache=True, nogil=True)
+def _poly_eval(c, u):
+    s = 0.0
+    for k in range(len(c) - 1, -1, -1):
+        s = s * u + c[k]
+    return s
+
+
+@njit(cache=True, nogil=True)
+def _poly_moments(u, n, grp, keep, mom, rhs, cnt):
+    """Per group Σu^k (k ≤ 8), Σn·u^k (k ≤ 4) and the count, over the kept samples."""
+    mom[:] = 0.0
+    rhs[:] = 0.0
+    cnt[:] = 0.0
+    for i in range(len(u)):
+        if keep[i]:
+            g = grp[i]
+            cnt[g] += 1.0
+            v = 1.0
+            for k in range(9):
+                mom[g, k] += v
+                if k < 5:
+                    rhs[g, k] += n[i] * v
+                v *= u[i]
+
+
+@njit(cache=True, nogil=True)
+def bend_fits(u, n, grp, n_grp, n_iter):
+    """The fits of ``recon.edge_fit.bend_f``: per group, a quartic with 3.5-sigma clipping
+    (``n_iter`` passes) and, on the kept samples, the quartic's and a quadratic's residual sums.
+    Returns (kept count, RSS quartic, RSS quadratic), each (G,)."""
+    N = len(u)
+    keep = np.ones(N, np.bool_)
+    mom = np.zeros((n_grp, 9))
+    rhs = np.zeros((n_grp, 5))
+    c4 = np.zeros((n_grp, 5))
+    cnt = np.zeros(n_grp)
+    r4 = np.zeros(N)
+
+    for _ in range(n_iter):
+        _poly_moments(u, n, grp, keep, mom, rhs, cnt)
+        for g in range(n_grp):
+            c4[g] = _poly_fit(mom[g], rhs[g], 4)
+        sabs = np.zeros(n_grp)
+        for i in range(N):
+            r4[i] = n[i] - _poly_eval(c4[grp[i]], u[i])
+            if keep[i]:
+                sabs[grp[i]] += abs(r4[i])
+        changed = False
+        for i in range(N):
+            g = grp[i]
+            sigma = 1.2533 * sabs[g] / max(cnt[g], 1.0)
+            k_new = abs(r4[i]) <= max(3.5 * sigma, 0.05)
+            if k_new != keep[i]:
+                changed = True
+            keep[i] = k_new
+        if not changed:
+            break
+    _poly_moments(u, n, grp, keep, mom, rhs, cnt)
+    c2 = np.zeros((n_grp, 3))
+    for g in range(n_grp):
+        c4[g] = _poly_fit(mom[g], rhs[g], 4)
+        c2[g] = _poly_fit(mom[g], rhs[g], 2)
+    rss4 = np.zeros(n_grp)
+    rss2 = np.zeros(n_grp)
+    for i in range(N):
+        if keep[i]:
+            g = grp[i]
+            a = n[i] - _poly_eval(c4[g], u[i])
+            b = n[i] - _poly_eval(c2[g], u[i])
+            rss4[g] += a * a
+            rss2[g] += b * b
+    return cnt, rss4, rss2
