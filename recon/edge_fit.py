@@ -26,33 +26,35 @@ BENT_EDGE_F, BENT_EDGE_MIN_PX = 20.0, 0.015   # a marker edge a quartic follows 
 
 
 def _edge_windows(img, horiz, st, c0, dark_high, seg, n_seg, hw, drift):
-    """Edge positions across ``2·hw + 1``-pixel windows, one window per sample (same hw).
+    """Edge positions across ``2·hw + 1``-pixel windows, one window per sample.
 
     horiz: the edge is nearer horizontal (windows are pixel columns at x = st, across = y);
     else windows are pixel rows at y = st, across = x. c0: predicted across coordinate.
-    dark_high: the dark side is towards larger across coordinates. Dark and light levels are
-    the mean of the ``min(max(hw − 1, 1), 3)`` pixels at each end of a window, smoothed by a
-    linear trend along each segment ``seg``; the edge is where the window's dark area (each
-    pixel's darkness between those levels, clipped to −0.5 … 1.5) ends. Windows are re-centred
-    on the measured edge until they stop moving (4 passes at most); a sample is ok when its
-    window is inside the image, its contrast above 0.3 of its segment's mean and the edge
-    within ``drift`` of c0. Returns (across position, ok). (Loops: ``recon.edge_kernels``.)"""
+    dark_high: the dark side is towards larger across coordinates. hw, drift: per sample or
+    one for all (the same along a segment). Dark and light levels are the mean of the
+    ``min(max(hw − 1, 1), 3)`` pixels at each end of a window, smoothed by a linear trend along
+    each segment ``seg``; the edge is where the window's dark area (each pixel's darkness
+    between those levels, clipped to −0.5 … 1.5) ends. Windows are re-centred on the measured
+    edge until they stop moving (4 passes at most); a sample is ok when its window is inside
+    the image, its contrast above 0.3 of its segment's mean and the edge within ``drift`` of
+    c0. Returns (across position, ok). (Loops: ``recon.edge_kernels``.)"""
     H, W = img.shape
+    n = len(st)
     return edge_windows(np.ascontiguousarray(img).reshape(-1), H, W,
                         np.ascontiguousarray(horiz, np.bool_), np.ascontiguousarray(st, np.int64),
                         np.ascontiguousarray(c0, np.float64),
                         np.ascontiguousarray(dark_high, np.bool_),
-                        np.ascontiguousarray(seg, np.int64), int(n_seg), int(hw), float(drift))
+                        np.ascontiguousarray(seg, np.int64), int(n_seg),
+                        np.ascontiguousarray(np.broadcast_to(hw, (n,)), np.int64),
+                        np.ascontiguousarray(np.broadcast_to(drift, (n,)), np.float64))
 
 
 def edge_points(img, horiz, st, c0, dark_high, seg, n_seg, hw):
-    """``_edge_windows`` for samples of mixed half-widths; returns (N, 2) points and ok."""
-    e = np.zeros(len(st))
-    ok = np.zeros(len(st), bool)
-    for h in np.unique(hw):
-        m = hw == h
-        e[m], ok[m] = _edge_windows(img, horiz[m], st[m], c0[m], dark_high[m], seg[m], n_seg,
-                                    int(h), drift=max(2.0 * h, 3.0))
+    """``_edge_windows`` for samples of half-widths hw (N,) (one per segment), each allowed to
+    drift max(2·hw, 3) px; returns (N, 2) points and ok."""
+    hw = np.asarray(hw, np.int64)
+    e, ok = _edge_windows(img, horiz, st, c0, dark_high, seg, n_seg, hw,
+                          np.maximum(2.0 * hw, 3.0))
     pts = np.where(horiz[:, None], np.column_stack([st, e]), np.column_stack([e, st]))
     return pts, ok
 
@@ -146,19 +148,13 @@ def fit_curves(p, grp, n_grp, origin, t_hat, n_hat, scale, kind, split=None, min
     clipping). Quadratic kinds fall back to lines on groups (or sides) with few points.
     Returns (Curves, rms (G,), rss (G,), kept count (G,), good (G,), coefficient covariance
     (G, 5, 5))."""
-    split = np.zeros(n_grp) if split is None else split
-    q = p - origin[grp]
-    u = np.einsum("ij,ij->i", q, t_hat[grp]) / scale[grp] - split[grp]
-    n = np.einsum("ij,ij->i", q, n_hat[grp])
-    total = np.bincount(grp, None, n_grp)
-    n_pos = np.bincount(grp, (u > 0).astype(float), n_grp)
-    kind = np.asarray(kind).copy()
-    few = np.minimum(n_pos, total - n_pos) < 8
-    kind = np.where((kind == KINKED_QUAD) & few, KINKED_LINE, kind)
-    kind = np.where((kind == QUAD) & (total < 12), LINE, kind)
-    coef, rms, rss, cnt, good, cov = fit_groups(u, n, np.ascontiguousarray(grp, np.int64),
-                                                int(n_grp), _COLUMNS[kind], int(min_pts),
-                                                int(n_iter), EDGE_FIT_MAX_RMS_PX)
+    split = np.zeros(n_grp) if split is None else np.asarray(split, np.float64)
+    f64 = lambda x: np.ascontiguousarray(x, np.float64)
+    coef, rms, rss, cnt, good, cov = fit_groups(
+        f64(p).reshape(-1, 2), np.ascontiguousarray(grp, np.int64), int(n_grp), f64(origin),
+        f64(t_hat), f64(n_hat), f64(scale), f64(split),
+        np.ascontiguousarray(np.broadcast_to(kind, (n_grp,)), np.int64), _COLUMNS, int(min_pts),
+        int(n_iter), EDGE_FIT_MAX_RMS_PX)
     return Curves(origin, t_hat, n_hat, scale, split, coef), rms, rss, cnt, good, cov
 
 

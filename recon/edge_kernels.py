@@ -47,13 +47,12 @@ def _segment_linear_fit(seg, x, y, ok, n_seg, out):
 
 @njit(cache=True, nogil=True)
 def edge_windows(flat, H, W, horiz, st, c0, dark_high, seg, n_seg, hw, drift):
-    """``recon.edge_fit._edge_windows`` for one half-width ``hw``: edge positions across
-    ``2·hw + 1``-pixel windows (flat: the image's pixels, row-major). Returns (e, ok)."""
+    """``recon.edge_fit._edge_windows``: edge positions across ``2·hw + 1``-pixel windows
+    (flat: the image's pixels, row-major; hw (N,) and drift (N,) per sample, the same along a
+    segment). Returns (e, ok)."""
     N = len(st)
-    L = 2 * hw + 1
-    k = min(max(hw - 1, 1), 3)
     size = H * W
-    prof = np.zeros((N, L), np.float32)
+    prof = np.zeros((N, 2 * max(hw.max() if N else 0, 0) + 1), np.float32)
     inside = np.zeros(N, np.bool_)
     ci = np.empty(N, np.int64)
     e = c0.copy()
@@ -71,17 +70,20 @@ def edge_windows(flat, H, W, horiz, st, c0, dark_high, seg, n_seg, hw, drift):
         for i in range(N):
             if not redo[i]:
                 continue
+            h = hw[i]
+            L = 2 * h + 1
+            k = min(max(h - 1, 1), 3)
             n_ac = H if horiz[i] else W
             n_ax = W if horiz[i] else H
             sgn = 1 if dark_high[i] else -1
             stride = W if horiz[i] else 1
             base = st[i] if horiz[i] else st[i] * W
             c = ci[i]
-            ins = st[i] >= 0 and st[i] < n_ax and c - hw >= 0 and c + hw < n_ac
+            ins = st[i] >= 0 and st[i] < n_ax and c - h >= 0 and c + h < n_ac
             inside[i] = ins
             if not ins:
-                c = min(max(c, hw), n_ac - 1 - hw)
-            first = base + (c + sgn * hw) * stride
+                c = min(max(c, h), n_ac - 1 - h)
+            first = base + (c + sgn * h) * stride
             step = stride * sgn
             for j in range(L):
                 idx = min(max(first - step * j, 0), size - 1)
@@ -106,13 +108,13 @@ def edge_windows(flat, H, W, horiz, st, c0, dark_high, seg, n_seg, hw, drift):
         for i in range(N):
             cst = max(contrast[i], 1e-6)
             f_dark = 0.0
-            for j in range(L):
+            for j in range(2 * hw[i] + 1):
                 f_dark += min(max((light[i] - prof[i, j]) / cst, -0.5), 1.5)
             sgn = 1 if dark_high[i] else -1
-            e[i] = ci[i] + sgn * (hw + 0.5 - f_dark)
+            e[i] = ci[i] + sgn * (hw[i] + 0.5 - f_dark)
             g = seg[i]
             ok[i] = (inside[i] and contrast[i] > 0.3 * (sc[g] / max(nc[g], 1.0))
-                     and abs(e[i] - c0[i]) <= drift)
+                     and abs(e[i] - c0[i]) <= drift[i])
             new_ci = np.int64(np.rint(e[i])) if ok[i] else ci[i]
             redo[i] = new_ci != ci[i]
             if redo[i]:
@@ -124,11 +126,14 @@ def edge_windows(flat, H, W, horiz, st, c0, dark_high, seg, n_seg, hw, drift):
 
 
 @njit(cache=True, nogil=True)
-def _solve(A, b):
-    """x with A x = b (small dense system, Gaussian elimination with partial pivoting)."""
+def _solve(A, b, M, x):
+    """x ← the solution of A x = b (small dense system; Gaussian elimination with partial
+    pivoting in the work matrix M, which is overwritten)."""
     n = len(b)
-    M = A.copy()
-    x = b.copy()
+    for i in range(n):
+        x[i] = b[i]
+        for j in range(n):
+            M[i, j] = A[i, j]
     for c in range(n):
         p = c
         for r in range(c + 1, n):
@@ -150,7 +155,6 @@ def _solve(A, b):
         for j in range(c + 1, n):
             s -= M[c, j] * x[j]
         x[c] = s / M[c, c]
-    return x
 
 
 @njit(cache=True, nogil=True)
@@ -163,22 +167,43 @@ def _basis_row(u, out):
     out[4] = up * u
 
 
+# Edge models (as recon.edge_fit): a line, a quadratic, or two pieces meeting at u = 0
+_LINE, _QUAD, _KINKED_LINE, _KINKED_QUAD = 0, 1, 2, 3
+
+
 @njit(cache=True, nogil=True)
-def fit_groups(u, n, grp, n_grp, cols, min_pts, n_iter, max_rms):
-    """The robust per-group least squares of ``recon.edge_fit.fit_curves``: n ≈ coef·basis(u)
-    over the group's active columns ``cols`` (G, 5), 3.5-sigma clipping (sigma from the mean
-    absolute residual), ``n_iter`` clipping passes at most.
-    Returns (coef (G, 5), rms, rss, cnt, good, cov (G, 5, 5))."""
-    N = len(u)
+def fit_groups(p, grp, n_grp, origin, t_hat, n_hat, scale, split, kind, columns, min_pts,
+               n_iter, max_rms):
+    """The robust per-group least squares of ``recon.edge_fit.fit_curves``: each group's points
+    p (N, 2) in its frame (u along t_hat / scale − split, n along n_hat), n ≈ coef·basis(u) over
+    the columns ``columns[kind]`` (quadratic kinds fall back to lines where a group, or a side
+    of its split, has few points), 3.5-sigma clipping (sigma from the mean absolute residual),
+    ``n_iter`` clipping passes at most. Returns (coef (G, 5), rms, rss, cnt, good,
+    cov (G, 5, 5))."""
+    N = len(p)
     phi = np.empty((N, 5))
-    for i in range(N):
-        _basis_row(u[i], phi[i])
+    n = np.empty(N)
     total = np.zeros(n_grp)
+    n_pos = np.zeros(n_grp)
     for i in range(N):
-        total[grp[i]] += 1.0
+        g = grp[i]
+        qx, qy = p[i, 0] - origin[g, 0], p[i, 1] - origin[g, 1]
+        u = (qx * t_hat[g, 0] + qy * t_hat[g, 1]) / scale[g] - split[g]
+        n[i] = qx * n_hat[g, 0] + qy * n_hat[g, 1]
+        _basis_row(u, phi[i])
+        total[g] += 1.0
+        if u > 0.0:
+            n_pos[g] += 1.0
+    cols = np.empty((n_grp, 5), np.bool_)
     ncol = np.zeros(n_grp)
     for g in range(n_grp):
+        k = kind[g]
+        if k == _KINKED_QUAD and min(n_pos[g], total[g] - n_pos[g]) < 8:
+            k = _KINKED_LINE
+        if k == _QUAD and total[g] < 12:
+            k = _LINE
         for c in range(5):
+            cols[g, c] = columns[k, c]
             if cols[g, c]:
                 ncol[g] += 1.0
     keep = np.ones(N, np.bool_)
@@ -188,6 +213,8 @@ def fit_groups(u, n, grp, n_grp, cols, min_pts, n_iter, max_rms):
     cnt = np.zeros(n_grp)
     weak = np.zeros(n_grp, np.bool_)
     r = np.zeros(N)
+    M = np.empty((5, 5))
+    sabs = np.zeros(n_grp)
     for it in range(n_iter + 1):
         A[:] = 0.0
         b[:] = 0.0
@@ -203,29 +230,30 @@ def fit_groups(u, n, grp, n_grp, cols, min_pts, n_iter, max_rms):
                 for c in range(a_, 5):
                     A[g, a_, c] += pa * phi[i, c]
         for g in range(n_grp):
+            Ag = A[g]
             for a_ in range(5):
                 for c in range(a_ + 1, 5):
-                    A[g, c, a_] = A[g, a_, c]
+                    Ag[c, a_] = Ag[a_, c]
             for a_ in range(5):
                 for c in range(5):
                     if not (cols[g, a_] and cols[g, c]):
-                        A[g, a_, c] = 0.0
+                        Ag[a_, c] = 0.0
                 if not cols[g, a_]:
-                    A[g, a_, a_] = 1.0
+                    Ag[a_, a_] = 1.0
                     b[g, a_] = 0.0
             weak[g] = cnt[g] < max(ncol[g] + 1.0, float(min_pts))
             if weak[g]:
-                A[g] = 0.0
+                Ag[:] = 0.0
                 b[g] = 0.0
                 for a_ in range(5):
-                    A[g, a_, a_] = 1.0
+                    Ag[a_, a_] = 1.0
             tr = 0.0
             for a_ in range(5):
-                tr += A[g, a_, a_]
+                tr += Ag[a_, a_]
             ridge = 1e-9 * (tr + 1.0)
             for a_ in range(5):
-                A[g, a_, a_] += ridge
-            coef[g] = _solve(A[g], b[g])
+                Ag[a_, a_] += ridge
+            _solve(Ag, b[g], M, coef[g])
         for i in range(N):
             g = grp[i]
             s = 0.0
@@ -234,7 +262,7 @@ def fit_groups(u, n, grp, n_grp, cols, min_pts, n_iter, max_rms):
             r[i] = n[i] - s
         if it == n_iter:
             break
-        sabs = np.zeros(n_grp)
+        sabs[:] = 0.0
         for i in range(N):
             if keep[i]:
                 sabs[grp[i]] += abs(r[i])
@@ -257,19 +285,22 @@ def fit_groups(u, n, grp, n_grp, cols, min_pts, n_iter, max_rms):
     rms = np.empty(n_grp)
     good = np.empty(n_grp, np.bool_)
     cov = np.zeros((n_grp, 5, 5))
-    eye = np.eye(5)
+    unit = np.zeros(5)
+    col = np.empty(5)
     for g in range(n_grp):
         rms[g] = np.sqrt(rss[g] / max(cnt[g], 1.0))
         good[g] = (cnt[g] >= min_pts and cnt[g] >= 0.6 * total[g] and rms[g] <= max_rms
                    and not weak[g])
-        dof = max(cnt[g] - ncol[g], 1.0)
+        f = rss[g] / max(cnt[g] - ncol[g], 1.0)
         for c in range(5):
-            col = _solve(A[g], eye[c])      # A is symmetric: row c of the inverse
             if not cols[g, c]:
                 continue
+            unit[:] = 0.0
+            unit[c] = 1.0
+            _solve(A[g], unit, M, col)      # A is symmetric: row c of the inverse
             for a_ in range(5):
                 if cols[g, a_]:
-                    cov[g, c, a_] = col[a_] * rss[g] / dof
+                    cov[g, c, a_] = col[a_] * f
     return coef, rms, rss, cnt, good, cov
 
 
@@ -330,7 +361,9 @@ def _poly_fit(mom, rhs, deg):
         tr += A[i, i]
     for i in range(m):
         A[i, i] += 1e-9 * (tr + 1.0)
-    return _solve(A, rhs[:m].copy())
+    x = np.empty(m)
+    _solve(A, rhs[:m], np.empty((m, m)), x)
+    return x
 
 
 @njit(cache=True, nogil=True)
