@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from recon.edge_kernels import bend_fits, edge_windows, fit_groups, intersect_curves
+from recon.edge_kernels import sample_segments as _sample_segments
 
 HW_MIN, HW_MAX = 1, 5        # half-width (px) of the windows across an edge
 EDGE_FIT_MAX_RMS_PX = 0.25   # an edge whose fit residual is worse is occluded or not an edge
@@ -67,38 +68,15 @@ def sample_segments(a, b, hw, guards, skip_b=0.0, blur_px=1.0, max_samples=48):
     at a marker corner. ``skip_b``: length (px) left out at the b end. Long segments are
     sampled every few pixels, at most ``max_samples`` times.
     Returns per-sample (segment index, horiz, st, predicted across coordinate)."""
-    d = b - a
-    horiz = np.abs(d[:, 0]) >= np.abs(d[:, 1])
-    ax = np.where(horiz, 0, 1)
-    r = np.arange(len(a))
-    a_ax = a[r, ax]
-    d_ax = d[r, ax]
-    length = np.maximum(np.linalg.norm(d, axis=1), 1e-9)
-    stop = a_ax + d_ax * np.clip(1.0 - skip_b / length, 0.0, 1.0)
-    lo = np.ceil(np.minimum(a_ax, stop)).astype(np.int64)
-    hi = np.floor(np.maximum(a_ax, stop)).astype(np.int64)
-    span = np.maximum(hi - lo + 1, 0)
-    stride = np.maximum(np.ceil(span / max_samples), 1).astype(np.int64)
-    n = (span + stride - 1) // stride
-    seg = np.repeat(r, n)
-    first = np.repeat(np.cumsum(n) - n, n)
-    st = lo[seg] + (np.arange(n.sum()) - first) * stride[seg]
-    ac = 1 - ax[seg]
-    slope = d[seg, ac] / np.where(d_ax[seg] == 0, 1.0, d_ax[seg])
-    c0 = a[seg, ac] + (st - a_ax[seg]) * slope
-    q = np.where(horiz[seg, None], np.column_stack([st, c0]), np.column_stack([c0, st]))
-    half_ax = 0.5 + blur_px
-    half_ac = hw[seg] + 0.5 + blur_px
-    keep = np.ones(len(st), bool)
-    for p, dl in guards:
-        nl = np.column_stack([-dl[:, 1], dl[:, 0]])
-        nl = nl / np.maximum(np.linalg.norm(nl, axis=1), 1e-12)[:, None]
-        nl = nl[seg]
-        dist = np.abs(np.einsum("ij,ij->i", q - p[seg], nl))
-        n_ax = np.abs(np.where(horiz[seg], nl[:, 0], nl[:, 1]))
-        n_ac = np.abs(np.where(horiz[seg], nl[:, 1], nl[:, 0]))
-        keep &= dist > half_ax * n_ax + half_ac * n_ac
-    return seg[keep], horiz[seg][keep], st[keep], c0[keep]
+    S = len(a)
+
+    def per_segment(x, shape):
+        return np.ascontiguousarray(np.broadcast_to(x, shape), np.float64)
+
+    gp = np.array([per_segment(p, (S, 2)) for p, _ in guards]).reshape(-1, S, 2)
+    gd = np.array([per_segment(d, (S, 2)) for _, d in guards]).reshape(-1, S, 2)
+    return _sample_segments(per_segment(a, (S, 2)), per_segment(b, (S, 2)), per_segment(hw, (S,)),
+                            gp, gd, per_segment(skip_b, (S,)), float(blur_px), int(max_samples))
 
 
 # Edge models along a group's chord, u = t/scale − u_split: a line, a quadratic, or two pieces

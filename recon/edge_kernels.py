@@ -439,3 +439,65 @@ def bend_fits(u, n, grp, n_grp, n_iter):
             rss4[g] += a * a
             rss2[g] += b * b
     return cnt, rss4, rss2
+
+
+@njit(cache=True, nogil=True)
+def sample_segments(a, b, hw, guard_p, guard_d, skip_b, blur_px, max_samples):
+    """``recon.edge_fit.sample_segments``: integer steps along each segment a → b (S, 2),
+    kept where the sample's window clears every guard line (guard_p, guard_d: (n_guards, S, 2)).
+    Returns (segment index, horiz, st, predicted across coordinate) per kept sample."""
+    S = len(a)
+    horiz = np.empty(S, np.bool_)
+    lo = np.empty(S, np.int64)
+    stride = np.empty(S, np.int64)
+    count = np.empty(S, np.int64)
+    for r in range(S):
+        dx, dy = b[r, 0] - a[r, 0], b[r, 1] - a[r, 1]
+        horiz[r] = abs(dx) >= abs(dy)
+        ax = 0 if horiz[r] else 1
+        d_ax = dx if horiz[r] else dy
+        length = max(np.sqrt(dx * dx + dy * dy), 1e-9)
+        stop = a[r, ax] + d_ax * min(max(1.0 - skip_b[r] / length, 0.0), 1.0)
+        lo[r] = np.int64(np.ceil(min(a[r, ax], stop)))
+        hi = np.int64(np.floor(max(a[r, ax], stop)))
+        span = max(hi - lo[r] + 1, 0)
+        stride[r] = max(np.int64(np.ceil(span / max_samples)), 1)
+        count[r] = (span + stride[r] - 1) // stride[r]
+    total = count.sum()
+    seg = np.empty(total, np.int64)
+    hz = np.empty(total, np.bool_)
+    st = np.empty(total, np.int64)
+    c0 = np.empty(total)
+    m = 0
+    n_g = guard_p.shape[0]
+    for r in range(S):
+        h = horiz[r]
+        ax = 0 if h else 1
+        ac = 1 - ax
+        d_ax = b[r, ax] - a[r, ax]
+        slope = (b[r, ac] - a[r, ac]) / (d_ax if d_ax != 0.0 else 1.0)
+        half_ax = 0.5 + blur_px
+        half_ac = hw[r] + 0.5 + blur_px
+        for k in range(count[r]):
+            s_ = lo[r] + k * stride[r]
+            c = a[r, ac] + (s_ - a[r, ax]) * slope
+            qx = s_ if h else c
+            qy = c if h else s_
+            keep = True
+            for gi in range(n_g):
+                nx, ny = -guard_d[gi, r, 1], guard_d[gi, r, 0]
+                nn = max(np.sqrt(nx * nx + ny * ny), 1e-12)
+                nx, ny = nx / nn, ny / nn
+                dist = abs((qx - guard_p[gi, r, 0]) * nx + (qy - guard_p[gi, r, 1]) * ny)
+                n_ax = abs(nx if h else ny)
+                n_ac = abs(ny if h else nx)
+                if not dist > half_ax * n_ax + half_ac * n_ac:
+                    keep = False
+                    break
+            if keep:
+                seg[m] = r
+                hz[m] = h
+                st[m] = s_
+                c0[m] = c
+                m += 1
+    return seg[:m], hz[:m], st[:m], c0[:m]

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from recon.edge_fit import (EDGE_FIT_MAX_RMS_PX, KINKED_LINE, KINKED_QUAD, LINE, QUAD, _COLUMNS,
-                            _edge_windows, basis, bend_f, fit_curves, intersect)
+                            _edge_windows, basis, bend_f, fit_curves, intersect,
+                            sample_segments)
 
 
 # ---- reference: the numpy implementation before recon.edge_kernels --------------------------
@@ -218,6 +219,48 @@ def ref_bend_f(p, grp, n_grp, origin, t_hat, n_hat, scale, min_pts=12, n_iter=3)
     return np.where(few, 0.0, f), np.where(few, 0.0, excess)
 
 
+def ref_sample_segments(a, b, hw, guards, skip_b=0.0, blur_px=1.0, max_samples=48):
+    """Integer steps along each segment a → b (stepping x when it is nearer horizontal, else y).
+
+    A window (the sample's pixel, ±hw pixels across, widened by ``blur_px``) must stay clear of
+    every guard line (p, d) of its segment: the crossing edge at an X-corner, the adjacent edges
+    at a marker corner. ``skip_b``: length (px) left out at the b end. Long segments are
+    sampled every few pixels, at most ``max_samples`` times.
+    Returns per-sample (segment index, horiz, st, predicted across coordinate)."""
+    d = b - a
+    horiz = np.abs(d[:, 0]) >= np.abs(d[:, 1])
+    ax = np.where(horiz, 0, 1)
+    r = np.arange(len(a))
+    a_ax = a[r, ax]
+    d_ax = d[r, ax]
+    length = np.maximum(np.linalg.norm(d, axis=1), 1e-9)
+    stop = a_ax + d_ax * np.clip(1.0 - skip_b / length, 0.0, 1.0)
+    lo = np.ceil(np.minimum(a_ax, stop)).astype(np.int64)
+    hi = np.floor(np.maximum(a_ax, stop)).astype(np.int64)
+    span = np.maximum(hi - lo + 1, 0)
+    stride = np.maximum(np.ceil(span / max_samples), 1).astype(np.int64)
+    n = (span + stride - 1) // stride
+    seg = np.repeat(r, n)
+    first = np.repeat(np.cumsum(n) - n, n)
+    st = lo[seg] + (np.arange(n.sum()) - first) * stride[seg]
+    ac = 1 - ax[seg]
+    slope = d[seg, ac] / np.where(d_ax[seg] == 0, 1.0, d_ax[seg])
+    c0 = a[seg, ac] + (st - a_ax[seg]) * slope
+    q = np.where(horiz[seg, None], np.column_stack([st, c0]), np.column_stack([c0, st]))
+    half_ax = 0.5 + blur_px
+    half_ac = hw[seg] + 0.5 + blur_px
+    keep = np.ones(len(st), bool)
+    for p, dl in guards:
+        nl = np.column_stack([-dl[:, 1], dl[:, 0]])
+        nl = nl / np.maximum(np.linalg.norm(nl, axis=1), 1e-12)[:, None]
+        nl = nl[seg]
+        dist = np.abs(np.einsum("ij,ij->i", q - p[seg], nl))
+        n_ax = np.abs(np.where(horiz[seg], nl[:, 0], nl[:, 1]))
+        n_ac = np.abs(np.where(horiz[seg], nl[:, 1], nl[:, 0]))
+        keep &= dist > half_ax * n_ax + half_ac * n_ac
+    return seg[keep], horiz[seg][keep], st[keep], c0[keep]
+
+
 # ---- synthetic data -------------------------------------------------------------------------
 
 def _edge_image(rng, H=240, W=320, n_edges=12):
@@ -325,3 +368,22 @@ def test_bend_f_matches_the_array_code(seed):
     assert (f > 20).any() and (f[f > 0] < 20).any()
     np.testing.assert_allclose(f, f_ref, rtol=1e-6, atol=1e-9)
     np.testing.assert_allclose(ex, ex_ref, rtol=1e-6, atol=1e-12)
+
+
+def test_segment_samples_match_the_array_code():
+    rng = np.random.default_rng(3)
+    S = 200
+    a = rng.uniform(0, 500, (S, 2))
+    b = a + rng.normal(0, 60, (S, 2))
+    b[:3] = a[:3]                                          # zero-length segments
+    b[3, 1] = a[3, 1]                                      # exactly horizontal
+    hw = rng.integers(1, 6, S)
+    guards = [(a, rng.normal(0, 1, (S, 2))), (b, rng.normal(0, 1, (S, 2)))]
+    skip = rng.uniform(0, 8, S)
+    got = sample_segments(a, b, hw, guards, skip_b=skip, max_samples=24)
+    want = ref_sample_segments(a, b, hw, guards, skip_b=skip, max_samples=24)
+    unguarded = sample_segments(a, b, hw, [], skip_b=skip, max_samples=24)
+    assert 1000 < len(got[0]) < len(unguarded[0])          # the guards cut some samples
+    for g, w in zip(got, want):
+        np.testing.assert_array_equal(g, w) if g.dtype != float else np.testing.assert_allclose(
+            g, w, rtol=0, atol=1e-9)
