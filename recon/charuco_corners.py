@@ -262,9 +262,12 @@ def _retry(img, board, cand, Hm, rms_median):
     T = np.tile(np.eye(3), (len(cand), 1, 1))
     T[:, :2, 2] = shift
     Hs = T @ Hm
-    a = _refine(img, board, cand, Hs, SHORT_REACH, ok, rms_median)
-    b = _refine(img, board, cand, Hs, SHORTER_REACH, ok, rms_median)
-    return a.fine & b.fine & (np.linalg.norm(a.p - b.p, axis=1) <= REACH_AGREE_PX), a.p
+    K = len(cand)
+    reach = np.repeat([SHORT_REACH, SHORTER_REACH], K)      # both reaches in one pass
+    ab = _refine(img, board, np.tile(cand, 2), np.tile(Hs, (2, 1, 1)), reach, np.tile(ok, 2),
+                 rms_median)
+    pa, pb = ab.p[:K], ab.p[K:]
+    return ab.fine[:K] & ab.fine[K:] & (np.linalg.norm(pa - pb, axis=1) <= REACH_AGREE_PX), pa
 
 
 @dataclass(frozen=True)
@@ -279,11 +282,13 @@ class _Refined:
     rms_median: float       # median rms of the good edge fits (px; NaN if none)
 
 
-def _refine(img, board: BoardGeometry, cand, Hm, reach: float, agree, rms_median=None):
+def _refine(img, board: BoardGeometry, cand, Hm, reach, agree, rms_median=None):
     """The crossings of the two chessboard edges at corners ``cand``, predicted by homographies
-    Hm (board mm → px), edges sampled out to ``reach`` of a square. ``agree``: the prediction's
-    own consistency test; ``rms_median``: the edge-roughness reference (default: these edges')."""
+    Hm (board mm → px), edges sampled out to ``reach`` of a square (one, or (K,) each).
+    ``agree``: the prediction's own consistency test; ``rms_median``: the edge-roughness
+    reference (default: these edges')."""
     K0 = len(cand)
+    reach = np.broadcast_to(np.asarray(reach, float), (K0,))
     cmm = board.corners_mm[cand]
     p0 = _apply(Hm, cmm)
     J = _jacobian(Hm, cmm)
@@ -300,14 +305,14 @@ def _refine(img, board: BoardGeometry, cand, Hm, reach: float, agree, rms_median
     if not reliable.any():
         return _Refined(out_p, reliable, *flags, np.nan)
     idx = np.nonzero(reliable)[0]
-    Hm, p0, J, sv, margin_px = (x[reliable] for x in (Hm, p0, J, sv, margin_px))
+    Hm, p0, J, sv, margin_px, reach = (x[reliable] for x in (Hm, p0, J, sv, margin_px, reach))
     cmm = cmm[reliable]
     K = len(idx)
     hw = np.clip(np.floor(margin_px - 2.0), HW_MIN, HW_MAX).astype(np.int64)
     e_axes = np.eye(2)
     # half-edges: index (k, e, h) → k*4 + e*2 + h, from the corner outwards
-    ends = cmm[:, None, None, :] + (np.array([-1.0, 1.0])[None, None, :, None] * reach * s
-                                    * e_axes[None, :, None, :])
+    ends = cmm[:, None, None, :] + (np.array([-1.0, 1.0])[None, None, :, None]
+                                    * reach[:, None, None, None] * s * e_axes[None, :, None, :])
     b = _apply(Hm, ends).reshape(-1, 2)
     a = np.repeat(p0, 4, 0)
     full = _apply(Hm, cmm[:, None, None, :] + np.array([-1.0, 1.0])[None, None, :, None] * s
