@@ -221,25 +221,29 @@ def reconstruct(detections: list[ImageDetections], camera: CameraModel, layout: 
         t = time.perf_counter()
         poses = [p if p is not None else Pose(np.eye(3), np.zeros(3)) for p in bundle.poses]
         keep = np.isfinite(X).all(1)[pid]
+        X = np.where(np.isfinite(X).all(1)[:, None], X, 0.0)
+        start = None
         for round_ in range(2):
-            ok = np.isfinite(X).all(1)
             prior = None
             if options.refine_cell and cell_report.get("param_cov") is not None:
                 prior = (np.array(cell_report["params"]), np.array(cell_report["param_cov"]))
-            ref = refine_through_cell(np.where(ok[:, None], X, 0.0), img[keep], pid[keep], uv[keep],
+            ref = refine_through_cell(X, img[keep], pid[keep], uv[keep],
                                       camera, poses, cell, ns, min_rays=options.min_rays,
                                       fit_cell=prior is not None, cell_prior=prior,
-                                      z_ref_mm=cell_report.get("z_ref_mm"))
+                                      z_ref_mm=cell_report.get("z_ref_mm"), start=start)
             if round_ == 1:
                 break
             # reject sightings far off their point's reprojection (partly hidden or grazing
-            # targets), then refine again from the first solution
+            # targets), then refine again from the first solution (its linearisation, less the
+            # rejected rows, is the second round's first; unresolved points stay as they were)
             res = np.linalg.norm(ref.residuals_px, axis=1)
             sigma0 = float(np.nanmedian(res)) * 1.4826 if np.isfinite(res).any() else 0.0
             bad = np.isfinite(res) & (res > max(options.outlier_sigma * sigma0, options.outlier_floor_px))
             idx = np.flatnonzero(keep)
             keep[idx[bad]] = False
-            X = ref.points
+            X = ref.linearisation.points if prior is None else np.where(
+                np.isfinite(ref.points).all(1)[:, None], ref.points, 0.0)
+            start = ref.linearisation.rows(~bad) if prior is None else None
             if not bad.any():
                 break
         n_rejected = int(np.flatnonzero(~keep).size)
@@ -249,7 +253,8 @@ def reconstruct(detections: list[ImageDetections], camera: CameraModel, layout: 
         X = np.where(good[:, None], ref.points, np.nan)
         sigma, rms = ref.sigma, ref.rms_px
         sens = rig_sensitivities(ref.points, img[keep], pid[keep], uv[keep], camera, poses, cell,
-                                 ns, ref.report["sigma_px_used"])
+                                 ns, ref.report["sigma_px_used"],
+                                 base=None if options.refine_cell else ref.linearisation)
         wall = sens.wall
         # a point whose own sightings disagree more than the pooled σ0 says gets its own factor
         # (never below 1): few-ray points near a shear band were 7× their pooled σ

@@ -23,7 +23,7 @@ import numpy as np
 
 from recon.camera import CameraModel, Pose
 from recon.cell import CellQuadric
-from recon.triangulate import accumulate_normals, linearise
+from recon.triangulate import Linearisation, accumulate_normals, linearise
 
 # parameter → forward-difference step (its unit: mm for the wall, 1 for the indices)
 RIG_PARAMETERS = {"wall_mm": 0.05, "n_acrylic": 1e-3, "n_water": 1e-3, "n_air": 1e-4}
@@ -50,11 +50,14 @@ def _perturbed(cell: CellQuadric, ns, name: str, h: float):
 
 def rig_sensitivities(points: np.ndarray, image_index: np.ndarray, point_index: np.ndarray,
                       uv: np.ndarray, camera: CameraModel, poses: Sequence[Pose],
-                      cell: CellQuadric, ns, sigma_px: float) -> RigSensitivity:
+                      cell: CellQuadric, ns, sigma_px: float,
+                      base: Linearisation | None = None) -> RigSensitivity:
     """The refined points' sensitivities to the wall thickness and the refractive indices, and
     the wall thickness the sightings prefer. ``points`` (P, 3) the refined points, sightings as
     for ``triangulate.refine_through_cell``, ``ns`` the RefractiveIndices used, ``sigma_px`` the
-    image noise (for the wall's uncertainty).
+    image noise (for the wall's uncertainty). ``base``: the sightings' linearisation at these
+    points with this cell and ``ns`` (``RefinedPoints.linearisation``), instead of tracing again;
+    its rows at unresolved (NaN) points are not used.
 
     A wall entered wrong in the rig file leaves every ray slightly misplaced: the rays of a target
     still nearly meet (median residual 0.054 → 0.061 px for a wall 1.65 mm thin), but summed over
@@ -65,12 +68,19 @@ def rig_sensitivities(points: np.ndarray, image_index: np.ndarray, point_index: 
     uv = np.asarray(uv, float)
     Rs = np.stack([np.asarray(p.R, float) for p in poses])[img]
     Cs = np.stack([np.asarray(p.centre, float) for p in poses])[img]
-    r, J, valid, dirs = linearise(X[pidx], uv, camera, Rs, Cs, cell, ns, None)
+    finite = np.all(np.isfinite(X), 1)
+    if base is not None and len(base.r) == len(uv) and np.array_equal(
+            base.points[finite], X[finite]):
+        _, r, J, valid, dirs = base
+        valid = valid & finite[pidx]
+    else:
+        r, J, valid, dirs = linearise(X[pidx], uv, camera, Rs, Cs, cell, ns, None)
     use = valid & np.all(np.isfinite(uv), 1)
     r_p = {}
     for name, h in RIG_PARAMETERS.items():
         c_h, ns_h = _perturbed(cell, ns, name, h)
-        r_h, _, valid_h, _ = linearise(X[pidx], uv, camera, Rs, Cs, c_h, ns_h, dirs)
+        r_h, _, valid_h, _ = linearise(X[pidx], uv, camera, Rs, Cs, c_h, ns_h, dirs,
+                                       with_jacobian=False)
         use &= valid_h
         r_p[name] = (r_h - r) / h                                       # (M, 2) px per unit
     r0 = np.where(use[:, None], r, 0.0)

@@ -111,6 +111,20 @@ def _pixels_of_directions(camera: CameraModel, R: np.ndarray, dirs: np.ndarray):
     return uv, Dd @ Dn @ R
 
 
+class Linearisation(NamedTuple):
+    """The sightings' reprojection through the cell at given points (``linearise``)."""
+    points: np.ndarray        # (P, 3) mm, the points it was taken at (unresolved ones as given)
+    r: np.ndarray             # (M, 2) residuals px
+    J: np.ndarray             # (M, 2, 3) d(residual)/d(point) px/mm (0 where not valid)
+    valid: np.ndarray         # (M,) a refracted path reaches the camera
+    dirs: np.ndarray          # (M, 3) in-air directions (NaN where not valid; warm starts)
+
+    def rows(self, mask: np.ndarray) -> "Linearisation":
+        """The same at the sightings ``mask`` selects (points unchanged)."""
+        return Linearisation(self.points, self.r[mask], self.J[mask], self.valid[mask],
+                             self.dirs[mask])
+
+
 class RefinedPoints(NamedTuple):
     points: np.ndarray        # (P, 3) mm; NaN where unresolved
     sigma: np.ndarray         # (P, 3) mm standard uncertainty (x, y, z)
@@ -121,15 +135,19 @@ class RefinedPoints(NamedTuple):
     cell: CellQuadric         # the cell (refined when fit_cell)
     reason: list              # (P,) "" or why the point is unresolved
     report: dict
+    # the sightings at the points before unresolved ones are set to NaN (``start`` of a further
+    # refinement from them, or ``rig_sensitivities``' base)
+    linearisation: Linearisation | None = None
 
 
 def refine_through_cell(points0: np.ndarray, image_index: np.ndarray, point_index: np.ndarray,
                         uv: np.ndarray, camera: CameraModel, poses: Sequence[Pose],
                         cell: CellQuadric, ns, sigma_px: float | None = None,
-                        max_iterations: int = 10, tol_mm: float = 1e-7, min_rays: int = 3,
+                        max_iterations: int = 10, tol_mm: float = 1e-5, min_rays: int = 3,
                         huber_px: float | None = None, fit_cell: bool = False,
                         cell_prior: tuple[np.ndarray, np.ndarray] | None = None,
-                        z_ref_mm: float | None = None) -> RefinedPoints:
+                        z_ref_mm: float | None = None,
+                        start: Linearisation | None = None) -> RefinedPoints:
     """Gauss–Newton on the reprojection error through both walls, all points at once (3×3
     systems per point; with ``fit_cell`` also the cell's 7 parameters, Schur-eliminating the
     points). The forward model is ``project_through_cell`` (exact refraction); its Jacobian with
@@ -140,7 +158,15 @@ def refine_through_cell(points0: np.ndarray, image_index: np.ndarray, point_inde
     ``huber_px``: robust Huber weighting of sightings beyond this many pixels.
     ``cell_prior``: (params (7,), covariance (7, 7)) in the gauge of ``z_ref_mm`` (default the
     cell's centre height), e.g. from ``fit_cell_quadric``'s report; recommended with
-    ``fit_cell`` (the membrane alone constrains the wall weakly)."""
+    ``fit_cell`` (the membrane alone constrains the wall weakly).
+
+    Stops when no point moves by more than ``tol_mm``; that last step is applied to the
+    residuals to first order instead of tracing again (Gauss–Newton converges quadratically
+    here: from a 5e-3 mm step the next is < 1e-6 mm, from 6e-7 mm < 3e-9 mm, the forward model's
+    own noise, on the rendered sets; the residuals' error is second order in the step). ``start``:
+    a ``Linearisation`` of these sightings at ``points0`` with this cell and ``ns`` (e.g. an
+    earlier result's, ``.rows(kept)``), used for the first iteration instead of tracing again;
+    ignored unless its points are ``points0``."""
     X = np.array(points0, float)
     P = len(X)
     img = np.asarray(image_index, int)
@@ -158,8 +184,15 @@ def refine_through_cell(points0: np.ndarray, image_index: np.ndarray, point_inde
     n_iter = 0
     converged = False
     h_cell = 1e-4 * _param_scales(cell)
+    lin = None
+    if (start is not None and not fit_cell and len(start.r) == M
+            and np.array_equal(start.points, X, equal_nan=True)):
+        lin = start
+        dirs = start.dirs
     for n_iter in range(1, max_iterations + 1):
-        r, J, valid, dirs = linearise(X[pidx], uv, camera, Rs, Cs, cur_cell, ns, dirs)
+        if lin is None:
+            lin = Linearisation(X.copy(), *linearise(X[pidx], uv, camera, Rs, Cs, cur_cell, ns, dirs))
+        _, r, J, valid, dirs = lin
         use = valid & obs_ok & np.all(np.isfinite(X[pidx]), 1)
         w = np.ones(M)
         if huber_px is not None:
@@ -203,9 +236,14 @@ def refine_through_cell(points0: np.ndarray, image_index: np.ndarray, point_inde
         X = X + dX
         if np.nanmax(np.abs(dX), initial=0.0) < tol_mm and cell_step < tol_mm:
             converged = True
+            if not fit_cell:     # the last, small step to first order (the cell's: trace again)
+                lin = Linearisation(X.copy(), r + np.einsum("mki,mi->mk", J, dX[pidx]), J, valid, dirs)
             break
+        lin = None
     # final residuals, covariance
-    r, J, valid, dirs = linearise(X[pidx], uv, camera, Rs, Cs, cur_cell, ns, dirs)
+    if lin is None or fit_cell:
+        lin = Linearisation(X.copy(), *linearise(X[pidx], uv, camera, Rs, Cs, cur_cell, ns, dirs))
+    _, r, J, valid, dirs = lin
     use = valid & obs_ok & np.all(np.isfinite(X[pidx]), 1)
     r0 = np.where(use[:, None], r, 0.0)
     J0 = np.where(use[:, None, None], J, 0.0)
@@ -250,7 +288,7 @@ def refine_through_cell(points0: np.ndarray, image_index: np.ndarray, point_inde
         report["cell_sigma"] = np.sqrt(np.diag(cell_cov)).tolist()
         report["z_ref_mm"] = z_ref
     sigma = np.sqrt(np.diagonal(cov, axis1=1, axis2=2))
-    return RefinedPoints(X, sigma, cov, rms, n_obs, res, cur_cell, reason, report)
+    return RefinedPoints(X, sigma, cov, rms, n_obs, res, cur_cell, reason, report, lin)
 
 
 def _param_scales(cell: CellQuadric) -> np.ndarray:
@@ -260,18 +298,21 @@ def _param_scales(cell: CellQuadric) -> np.ndarray:
     return np.array([2 * r / L ** 2, 2 * r / L, 2 * r, 1.0, 1.0, 1.0 / L, 1.0 / L])
 
 
-def linearise(Xo, uv, camera, Rs, Cs, cell, ns, dirs0):
-    """Residuals (M, 2) px, d(residual)/d(point) (M, 2, 3), valid (M,), in-air directions."""
+def linearise(Xo, uv, camera, Rs, Cs, cell, ns, dirs0, with_jacobian: bool = True):
+    """Residuals (M, 2) px, d(residual)/d(point) (M, 2, 3) (None unless ``with_jacobian``),
+    valid (M,), in-air directions."""
     good = np.all(np.isfinite(Xo), 1)
     d0 = None
     if dirs0 is not None:
         d0 = np.where(np.all(np.isfinite(dirs0), 1)[:, None], dirs0, Xo - Cs)
     Xs = np.where(good[:, None], Xo, Cs + 1.0)  # placeholder rows, flagged invalid below
-    pr = project_through_cell(Xs, Cs, cell, ns, dirs0=d0, with_jacobian=True)
+    pr = project_through_cell(Xs, Cs, cell, ns, dirs0=d0, with_jacobian=with_jacobian)
     valid = pr.valid & good
     dirs = np.where(valid[:, None], pr.dirs_air, np.nan)
     d_safe = np.where(valid[:, None], pr.dirs_air, np.einsum("mji,mj->mi", Rs, np.tile([0, 0, 1.0], (len(Rs), 1))))
     pix, Jd = _pixels_of_directions(camera, Rs, d_safe)
+    if not with_jacobian:
+        return pix - uv, None, valid, dirs
     J = Jd @ np.where(valid[:, None, None], pr.ddir_dpoint, 0.0)
     return pix - uv, J, valid, dirs
 
