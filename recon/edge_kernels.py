@@ -15,14 +15,15 @@ from numba import njit
 
 
 @njit(cache=True, nogil=True)
-def _segment_linear_fit(seg, x, y, ok, n_seg, out):
-    """Per segment least-squares line y ≈ a + b·x over the ``ok`` samples, evaluated at x."""
+def _segment_linear_fit(seg, x, y, ok, dirty, n_seg, out):
+    """Per segment least-squares line y ≈ a + b·x over the ``ok`` samples, evaluated at x; only
+    the segments marked ``dirty`` (the others' ``out`` is left as it is)."""
     n = len(seg)
     sw = np.zeros(n_seg)
     sx = np.zeros(n_seg)
     sy = np.zeros(n_seg)
     for i in range(n):
-        if ok[i]:
+        if ok[i] and dirty[seg[i]]:
             g = seg[i]
             sw[g] += 1.0
             sx[g] += x[i]
@@ -34,22 +35,24 @@ def _segment_linear_fit(seg, x, y, ok, n_seg, out):
     sxx = np.zeros(n_seg)
     sxy = np.zeros(n_seg)
     for i in range(n):
-        if ok[i]:
+        if ok[i] and dirty[seg[i]]:
             g = seg[i]
             dx = x[i] - sx[g]
             sxx[g] += dx * dx
             sxy[g] += dx * (y[i] - sy[g])
     for i in range(n):
         g = seg[i]
-        slope = sxy[g] / sxx[g] if (sw[g] > 3.0 and sxx[g] > 0.0) else 0.0
-        out[i] = sy[g] + slope * (x[i] - sx[g])
+        if dirty[g]:
+            slope = sxy[g] / sxx[g] if (sw[g] > 3.0 and sxx[g] > 0.0) else 0.0
+            out[i] = sy[g] + slope * (x[i] - sx[g])
 
 
 @njit(cache=True, nogil=True)
 def edge_windows(flat, H, W, horiz, st, c0, dark_high, seg, n_seg, hw, drift):
     """``recon.edge_fit._edge_windows``: edge positions across ``2·hw + 1``-pixel windows
     (flat: the image's pixels, row-major; hw (N,) and drift (N,) per sample, the same along a
-    segment). Returns (e, ok)."""
+    segment). A pass recomputes only the segments in which a window moved in the pass before
+    (the others' levels and edges would come out the same). Returns (e, ok)."""
     N = len(st)
     size = H * W
     prof = np.zeros((N, 2 * max(hw.max() if N else 0, 0) + 1), np.float32)
@@ -58,11 +61,14 @@ def edge_windows(flat, H, W, horiz, st, c0, dark_high, seg, n_seg, hw, drift):
     e = c0.copy()
     ok = np.zeros(N, np.bool_)
     redo = np.ones(N, np.bool_)
+    dirty = np.ones(n_seg, np.bool_)
+    moved = np.zeros(n_seg, np.bool_)
     dark_m = np.empty(N)
     light_m = np.empty(N)
     dark = np.empty(N)
     light = np.empty(N)
-    contrast = np.empty(N)
+    sc = np.zeros(n_seg)
+    nc = np.zeros(n_seg)
     x = st.astype(np.float64)
     for i in range(N):
         ci[i] = np.int64(np.rint(c0[i]))
@@ -95,33 +101,39 @@ def edge_windows(flat, H, W, horiz, st, c0, dark_high, seg, n_seg, hw, drift):
                 sl += prof[i, L - k + j]
             dark_m[i] = sd / np.float32(k)
             light_m[i] = sl / np.float32(k)
-        _segment_linear_fit(seg, x, dark_m, inside, n_seg, dark)
-        _segment_linear_fit(seg, x, light_m, inside, n_seg, light)
-        sc = np.zeros(n_seg)
-        nc = np.zeros(n_seg)
+        _segment_linear_fit(seg, x, dark_m, inside, dirty, n_seg, dark)
+        _segment_linear_fit(seg, x, light_m, inside, dirty, n_seg, light)
+        for g in range(n_seg):
+            if dirty[g]:
+                sc[g] = 0.0
+                nc[g] = 0.0
         for i in range(N):
-            contrast[i] = light[i] - dark[i]
-            if inside[i]:
-                sc[seg[i]] += contrast[i]
+            if dirty[seg[i]] and inside[i]:
+                sc[seg[i]] += light[i] - dark[i]
                 nc[seg[i]] += 1.0
-        any_moved = False
+        moved[:] = False
         for i in range(N):
-            cst = max(contrast[i], 1e-6)
+            g = seg[i]
+            redo[i] = False
+            if not dirty[g]:
+                continue
+            contrast = light[i] - dark[i]
+            inv = 1.0 / max(contrast, 1e-6)
             f_dark = 0.0
             for j in range(2 * hw[i] + 1):
-                f_dark += min(max((light[i] - prof[i, j]) / cst, -0.5), 1.5)
+                f_dark += min(max((light[i] - prof[i, j]) * inv, -0.5), 1.5)
             sgn = 1 if dark_high[i] else -1
             e[i] = ci[i] + sgn * (hw[i] + 0.5 - f_dark)
-            g = seg[i]
-            ok[i] = (inside[i] and contrast[i] > 0.3 * (sc[g] / max(nc[g], 1.0))
+            ok[i] = (inside[i] and contrast > 0.3 * (sc[g] / max(nc[g], 1.0))
                      and abs(e[i] - c0[i]) <= drift[i])
             new_ci = np.int64(np.rint(e[i])) if ok[i] else ci[i]
-            redo[i] = new_ci != ci[i]
-            if redo[i]:
-                any_moved = True
+            if new_ci != ci[i]:
+                redo[i] = True
+                moved[g] = True
             ci[i] = new_ci
-        if not any_moved:
+        if not moved.any():
             break
+        dirty[:] = moved
     return e, ok
 
 
