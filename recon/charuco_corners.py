@@ -367,7 +367,7 @@ def _refine(img, board: BoardGeometry, cand, Hm, reach, agree, rms_median=None):
     # the corner (a shear band) is invisible to the whole-edge fits above
     ht, hn, hl = frame(a, b)
     halves, _, _, _, good_h, cov_h = fit_curves(pts[ok], seg[ok], 4 * K, a, ht, hn, hl,
-                                                np.full(4 * K, QUAD))
+                                                np.full(4 * K, QUAD), with_cov=True)
     pq = np.where(np.isfinite(p), p, p0)
     f_h, _ = halves.residual(np.repeat(pq, 4, 0))
     u_h = np.einsum("ij,ij->i", np.repeat(pq, 4, 0) - a, ht) / hl

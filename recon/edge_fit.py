@@ -121,18 +121,19 @@ class Curves:
 
 
 def fit_curves(p, grp, n_grp, origin, t_hat, n_hat, scale, kind, split=None, min_pts=4,
-                n_iter=3):
+               n_iter=3, with_cov=False):
     """Robust per-group least-squares edge curves of the given ``kind`` (G,) (3.5-sigma MAD
     clipping). Quadratic kinds fall back to lines on groups (or sides) with few points.
     Returns (Curves, rms (G,), rss (G,), kept count (G,), good (G,), coefficient covariance
-    (G, 5, 5))."""
+    (G, 5, 5) if ``with_cov``, else None)."""
     split = np.zeros(n_grp) if split is None else np.asarray(split, np.float64)
     f64 = lambda x: np.ascontiguousarray(x, np.float64)
     coef, rms, rss, cnt, good, cov = fit_groups(
         f64(p).reshape(-1, 2), np.ascontiguousarray(grp, np.int64), int(n_grp), f64(origin),
         f64(t_hat), f64(n_hat), f64(scale), f64(split),
         np.ascontiguousarray(np.broadcast_to(kind, (n_grp,)), np.int64), _COLUMNS, int(min_pts),
-        int(n_iter), EDGE_FIT_MAX_RMS_PX)
+        int(n_iter), EDGE_FIT_MAX_RMS_PX, bool(with_cov))
+    cov = cov if with_cov else None
     return Curves(origin, t_hat, n_hat, scale, split, coef), rms, rss, cnt, good, cov
 
 

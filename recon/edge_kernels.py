@@ -185,13 +185,14 @@ _LINE, _QUAD, _KINKED_LINE, _KINKED_QUAD = 0, 1, 2, 3
 
 @njit(cache=True, nogil=True)
 def fit_groups(p, grp, n_grp, origin, t_hat, n_hat, scale, split, kind, columns, min_pts,
-               n_iter, max_rms):
+               n_iter, max_rms, with_cov):
     """The robust per-group least squares of ``recon.edge_fit.fit_curves``: each group's points
     p (N, 2) in its frame (u along t_hat / scale − split, n along n_hat), n ≈ coef·basis(u) over
     the columns ``columns[kind]`` (quadratic kinds fall back to lines where a group, or a side
     of its split, has few points), 3.5-sigma clipping (sigma from the mean absolute residual),
-    ``n_iter`` clipping passes at most. Returns (coef (G, 5), rms, rss, cnt, good,
-    cov (G, 5, 5))."""
+    ``n_iter`` clipping passes at most; a group whose kept points stop changing is done (the
+    passes after would give it the same fit). Returns (coef (G, 5), rms, rss, cnt, good,
+    cov (G, 5, 5), zero unless ``with_cov``)."""
     N = len(p)
     phi = np.empty((N, 5))
     n = np.empty(N)
@@ -227,14 +228,17 @@ def fit_groups(p, grp, n_grp, origin, t_hat, n_hat, scale, split, kind, columns,
     r = np.zeros(N)
     M = np.empty((5, 5))
     sabs = np.zeros(n_grp)
+    active = np.ones(n_grp, np.bool_)
     for it in range(n_iter + 1):
-        A[:] = 0.0
-        b[:] = 0.0
-        cnt[:] = 0.0
+        for g in range(n_grp):
+            if active[g]:
+                A[g] = 0.0
+                b[g] = 0.0
+                cnt[g] = 0.0
         for i in range(N):
-            if not keep[i]:
-                continue
             g = grp[i]
+            if not (keep[i] and active[g]):
+                continue
             cnt[g] += 1.0
             for a_ in range(5):
                 pa = phi[i, a_]
@@ -242,6 +246,8 @@ def fit_groups(p, grp, n_grp, origin, t_hat, n_hat, scale, split, kind, columns,
                 for c in range(a_, 5):
                     A[g, a_, c] += pa * phi[i, c]
         for g in range(n_grp):
+            if not active[g]:
+                continue
             Ag = A[g]
             for a_ in range(5):
                 for c in range(a_ + 1, 5):
@@ -268,6 +274,8 @@ def fit_groups(p, grp, n_grp, origin, t_hat, n_hat, scale, split, kind, columns,
             _solve(Ag, b[g], M, coef[g])
         for i in range(N):
             g = grp[i]
+            if not active[g]:
+                continue
             s = 0.0
             for a_ in range(5):
                 s += phi[i, a_] * coef[g, a_]
@@ -276,17 +284,20 @@ def fit_groups(p, grp, n_grp, origin, t_hat, n_hat, scale, split, kind, columns,
             break
         sabs[:] = 0.0
         for i in range(N):
-            if keep[i]:
+            if keep[i] and active[grp[i]]:
                 sabs[grp[i]] += abs(r[i])
-        changed = False
+        changed = np.zeros(n_grp, np.bool_)
         for i in range(N):
             g = grp[i]
+            if not active[g]:
+                continue
             sigma = 1.2533 * sabs[g] / max(cnt[g], 1.0)
             k_new = abs(r[i]) <= max(3.5 * sigma, 0.05)
             if k_new != keep[i]:
-                changed = True
+                changed[g] = True
             keep[i] = k_new
-        if not changed:
+        active &= changed
+        if not active.any():
             break
     cnt[:] = 0.0
     rss = np.zeros(n_grp)
@@ -303,6 +314,8 @@ def fit_groups(p, grp, n_grp, origin, t_hat, n_hat, scale, split, kind, columns,
         rms[g] = np.sqrt(rss[g] / max(cnt[g], 1.0))
         good[g] = (cnt[g] >= min_pts and cnt[g] >= 0.6 * total[g] and rms[g] <= max_rms
                    and not weak[g])
+        if not with_cov:
+            continue
         f = rss[g] / max(cnt[g] - ncol[g], 1.0)
         for c in range(5):
             if not cols[g, c]:

@@ -335,7 +335,7 @@ def test_fit_curves_match_the_array_code(seed):
     pts, grp, n_grp, origin, t_hat, n_hat, scale, kinds = _curve_groups(rng)
     split = rng.uniform(-0.2, 0.2, n_grp)
     curves, rms, rss, cnt, good, cov = fit_curves(pts, grp, n_grp, origin, t_hat, n_hat, scale,
-                                                  kinds, split)
+                                                  kinds, split, with_cov=True)
     ref = ref_fit_curves(pts, grp, n_grp, origin, t_hat, n_hat, scale, kinds, split)
     assert 0 < good.sum() < n_grp                          # both outcomes exercised
     for got, want in zip((curves.coef, rms, rss, cnt, good, cov), ref):
