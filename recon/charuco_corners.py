@@ -169,9 +169,11 @@ def _marker_predictions(board: BoardGeometry, markers: dict[int, np.ndarray]):
         return cand, np.zeros((0, 3, 3)), np.zeros(0, bool), np.zeros(0, bool)
     cmm = board.corners_mm[cand]
     ia, ib = board.diagonal[cand, 0], board.diagonal[cand, 1]
-    # each marker alone, and (where both are seen) the pair, predict the corner
-    Ha = _homographies(board.marker_mm[ia], np.where(have[ia][:, None, None], det[ia], 0.0))
-    Hb = _homographies(board.marker_mm[ib], np.where(have[ib][:, None, None], det[ib], 0.0))
+    # each marker alone (one homography per marker seen), and (where both are seen) the pair,
+    # predict the corner
+    H_one = np.tile(np.eye(3), (len(board.marker_ids), 1, 1))
+    H_one[have] = _homographies(board.marker_mm[have], det[have])
+    Ha, Hb = H_one[ia], H_one[ib]
     pair = n_have[cand] == 2
     Hm = np.where(have[ia][:, None, None], Ha, Hb)
     if pair.any():
