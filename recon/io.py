@@ -62,24 +62,37 @@ def _read_and_detect(args) -> ImageRead:
     return ImageRead(index, str(path), detect_image(img, layout, image_index=index))
 
 
+def detection_pool(workers: int = 2) -> ProcessPoolExecutor:
+    """A process pool for ``detect_photo_set`` that a caller keeps across photo sets (the
+    service, one per test): each worker's start-up (interpreter, numpy, OpenCV, the compiled
+    edge loops: ~1 s) is then paid once, not per set."""
+    # spawn, not fork: a forked child inherits OpenCV's thread pool in a broken state and can
+    # hang in its first parallel call (the parent may have used cv2 already)
+    return ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"))
+
+
 def detect_photo_set(paths: list[Path], layout: TargetLayout, workers: int = 2,
-                     progress=None) -> list[ImageRead]:
-    """Decode and detect every image; ``progress(done, total)`` after each."""
+                     progress=None, pool: ProcessPoolExecutor | None = None) -> list[ImageRead]:
+    """Decode and detect every image; ``progress(done, total)`` after each. ``pool``: a
+    ``detection_pool`` to use (default: one of ``workers`` processes for this call only)."""
     jobs = [(i, p, layout) for i, p in enumerate(paths)]
     out: list[ImageRead] = []
-    if workers <= 1 or len(jobs) < 2:
+    if pool is None and (workers <= 1 or len(jobs) < 2):
         for j in jobs:
             out.append(_read_and_detect(j))
             if progress:
                 progress(len(out), len(jobs))
         return out
-    # spawn, not fork: a forked child inherits OpenCV's thread pool in a broken state and can
-    # hang in its first parallel call (the parent may have used cv2 already)
-    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+    own = pool is None
+    pool = detection_pool(workers) if own else pool
+    try:
         for r in pool.map(_read_and_detect, jobs, chunksize=1):
             out.append(r)
             if progress:
                 progress(len(out), len(jobs))
+    finally:
+        if own:
+            pool.shutdown()
     return out
 
 

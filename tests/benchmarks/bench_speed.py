@@ -4,13 +4,16 @@
 
 SET_DIR: a rendered photo set (default: the speed case, 48 full-resolution 4928×3264 JPEGs of
 the sheared sand with a ChArUco sheet, out/bench/charuco_1.0_jpeg, rendered by bench_recon.py
---scale 1 --jpeg if missing). Each run, alternating so load drifts hit both alike:
+--scale 1 --jpeg if missing). Each run, alternating so load drifts hit both alike, on one
+pool of 2 worker processes started (and warmed by a detection of two images) beforehand, as
+the service keeps one for a whole test:
 - floor: decode every image and detect its ArUco markers (OpenCV's detectMarkers, as the
-  product calls it) on a pool of 2 processes — what no reconstruction can avoid;
-- product: ``recon.io.detect_photo_set`` (decode, detect, sub-pixel markers and X-corners, the
-  same pool) then ``recon.pipeline.reconstruct`` (shipped configs, the truth camera).
+  product calls it) — what no reconstruction can avoid;
+- product: ``recon.io.detect_photo_set`` (decode, detect, sub-pixel markers and X-corners)
+  then ``recon.pipeline.reconstruct`` (shipped configs, the truth camera).
 Prints per run and the medians: floor, product total, its after-detection part, total / floor
-(issue 3: total ≤ 15 s, ≤ 1.5 × the floor, after detection ≤ 2 s on this 2-core machine).
+(issue 3: total ≤ 15 s, ≤ 1.5 × the floor, after detection ≤ 2 s on this 2-core machine), and
+once, the product as ``photosoil reconstruct`` runs it: with a pool of its own, started cold.
 """
 from __future__ import annotations
 
@@ -20,8 +23,6 @@ import os
 import statistics
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
-from multiprocessing import get_context
 from pathlib import Path
 
 for _v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
@@ -47,11 +48,11 @@ def floor_s(paths, layout, pool) -> tuple[float, int]:
     return time.perf_counter() - t0, n
 
 
-def product_s(paths, layout, rig, camera) -> tuple[float, float, float]:
+def product_s(paths, layout, rig, camera, pool=None) -> tuple[float, float, float]:
     from recon.io import detect_photo_set
     from recon.pipeline import reconstruct
     t0 = time.perf_counter()
-    reads = detect_photo_set(paths, layout, workers=2)
+    reads = detect_photo_set(paths, layout, workers=2, pool=pool)
     t1 = time.perf_counter()
     rec = reconstruct([r.detections for r in reads if r.detections is not None], camera, layout, rig)
     t2 = time.perf_counter()
@@ -65,7 +66,7 @@ def main() -> int:
     args = ap.parse_args()
     from photosoil_lab.config import load_config
     from recon.camera import CameraModel
-    from recon.io import list_images
+    from recon.io import detect_photo_set, detection_pool, list_images
     from recon.rig import RigGeometry
     from recon.targets import TargetLayout
     set_dir = args.set_dir
@@ -80,11 +81,11 @@ def main() -> int:
     paths = list_images(set_dir)
     print(f"{set_dir}: {len(paths)} images, {camera.width}×{camera.height}")
     floors, totals, afters = [], [], []
-    with ProcessPoolExecutor(max_workers=2, mp_context=get_context("spawn")) as pool:
-        floor_s(paths[:2], layout, pool)                        # start the workers
+    with detection_pool(2) as pool:
+        detect_photo_set(paths[:2], layout, pool=pool)          # start and warm the workers
         for run in range(args.runs):
             f, n = floor_s(paths, layout, pool)
-            total, after, v = product_s(paths, layout, rig, camera)
+            total, after, v = product_s(paths, layout, rig, camera, pool)
             floors.append(f), totals.append(total), afters.append(after)
             print(f"run {run + 1}: floor {f:.2f} s ({n} markers), product {total:.2f} s "
                   f"(after detection {after:.2f} s), ratio {total / f:.2f}; volume error "
@@ -92,6 +93,9 @@ def main() -> int:
     mf, mt, ma = (statistics.median(x) for x in (floors, totals, afters))
     print(f"median of {args.runs}: floor {mf:.2f} s, product {mt:.2f} s, after detection {ma:.2f} s, "
           f"ratio {mt / mf:.2f}  (limits: 15 s, 1.5 ×, 2 s)")
+    total, after, _ = product_s(paths, layout, rig, camera)
+    print(f"cold (a pool of its own, as photosoil reconstruct): product {total:.2f} s "
+          f"(after detection {after:.2f} s)")
     return 0
 
 
