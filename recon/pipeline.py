@@ -17,7 +17,7 @@ from recon.bundle import BundleResult, adjust
 from recon.camera import CameraModel, Pose
 from recon.cell import CellQuadric, fit_cell_quadric
 from recon.observations import ImageDetections, corner_key, marker_key
-from recon.refraction import RefractiveIndices, pixel_rays, trace_into_water
+from recon.refraction import RefractiveIndices, sighting_rays, trace_into_water
 from recon.rig import RigGeometry
 from recon.surface import SurfaceModel, SurfaceResult, fit_surface
 from recon.targets import TargetLayout
@@ -97,27 +97,28 @@ def water_observations(detections: list[ImageDetections], poses: list[Pose | Non
     the curved surface and refine without bias; a marker's centre in the image is not the image
     of any fixed point of it (the chord plane's centre moves under non-projective refraction).
     A ChArUco sheet adds its inner chessboard corners (``corner:<id>``)."""
-    water_ids = _water_groups(layout)
-    keys: dict[str, int] = {}
-    img, pid, uv = [], [], []
-
-    def add(i, key, p):
-        k = keys.setdefault(key, len(keys))
-        img.append(i)
-        pid.append(k)
-        uv.append(p)
-
+    water_ids = np.array(sorted(_water_groups(layout)), int)
+    # each sighting's target as one integer: 4·id + k for marker corners, −1 − id for corners
+    codes, img, uv = [np.zeros(0, int)], [np.zeros(0, int)], [np.zeros((0, 2))]
     for i, det in enumerate(detections):
         if poses[i] is None:
             continue
-        for mid, quad in zip(det.marker_ids, det.marker_corners):
-            if int(mid) in water_ids and np.isfinite(quad).all():
-                for k in range(4):
-                    add(i, f"{marker_key(mid)}:{k}", quad[k])
-        for cid, p in zip(det.corner_ids, det.corner_points):
-            add(i, corner_key(cid), p)
-    return (list(keys), np.array(img, int), np.array(pid, int),
-            np.array(uv, float).reshape(-1, 2))
+        mids = np.asarray(det.marker_ids, int).reshape(-1)
+        quads = np.asarray(det.marker_corners, float).reshape(-1, 4, 2)
+        use = np.isin(mids, water_ids) & np.isfinite(quads).all(axis=(1, 2))
+        cids = np.asarray(det.corner_ids, int).reshape(-1)
+        codes += [(4 * mids[use][:, None] + np.arange(4)).ravel(), -1 - cids]
+        uv += [quads[use].reshape(-1, 2), np.asarray(det.corner_points, float).reshape(-1, 2)]
+        img.append(np.full(4 * int(use.sum()) + len(cids), i))
+    codes = np.concatenate(codes)
+    # point indices in order of first sighting
+    uniq, first, inv = np.unique(codes, return_index=True, return_inverse=True)
+    order = np.argsort(first, kind="stable")
+    rank = np.empty(len(uniq), int)
+    rank[order] = np.arange(len(uniq))
+    keys = [f"{marker_key(c // 4)}:{c % 4}" if c >= 0 else corner_key(-1 - c)
+            for c in uniq[order].tolist()]
+    return keys, np.concatenate(img), rank[inv.reshape(-1)], np.concatenate(uv)
 
 
 def marker_centres_from_corners(points: dict[str, np.ndarray], sigma: dict[str, np.ndarray]):
@@ -200,12 +201,7 @@ def reconstruct(detections: list[ImageDetections], camera: CameraModel, layout: 
     keys, img, pid, uv = water_observations(detections, bundle.poses, layout)
     if not keys:
         raise ReconstructionError("no membrane, pedestal or cap targets were seen in the oriented images")
-    origins = np.empty((len(uv), 3))
-    dirs = np.empty((len(uv), 3))
-    for i in np.unique(img):
-        m = img == i
-        c, d = pixel_rays(camera, bundle.poses[i], uv[m])
-        origins[m], dirs[m] = c, d
+    origins, dirs = sighting_rays(camera, bundle.poses, img, uv)
     p_in, d_w, valid = trace_into_water(origins, dirs, cell, ns.n_air, ns.n_acrylic, ns.n_water)
     if not valid.all():
         warnings.append(f"{int((~valid).sum())} water sightings miss the cell wall model: dropped")

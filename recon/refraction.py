@@ -171,6 +171,23 @@ def pixel_rays(camera: CameraModel, pose: Pose, uv: np.ndarray) -> tuple[np.ndar
     return pose.centre, _unit(d)
 
 
+def sighting_rays(camera: CameraModel, poses, image_index: np.ndarray, uv: np.ndarray):
+    """``pixel_rays`` of many images at once: sightings ``uv`` (M, 2) in images ``image_index``
+    (M,) of ``poses`` → (camera centres (M, 3), unit in-air directions (M, 3)), global mm."""
+    uv = np.asarray(uv, float).reshape(-1, 2)
+    img = np.asarray(image_index, int)
+    if not len(img):
+        return np.zeros((0, 3)), np.zeros((0, 3))
+    used = np.unique(img)
+    R = np.zeros((len(poses), 3, 3))
+    C = np.zeros((len(poses), 3))
+    R[used] = [poses[i].R for i in used]
+    C[used] = [poses[i].centre for i in used]
+    x, y = camera.pixel_to_normalized(uv[:, 0], uv[:, 1])
+    d = np.einsum("mj,mjk->mk", np.column_stack([x, y, np.ones_like(x)]), R[img])  # camera → world
+    return C[img], _unit(d)
+
+
 # ----------------------------------------------------------------------------------------------
 # Forward: water points → in-air rays
 # ----------------------------------------------------------------------------------------------

@@ -45,6 +45,20 @@ def evaluate(theta, s, knots, M, coef, ds=0, dth=0) -> np.ndarray:
     return np.einsum("if,if->i", B @ C, F).reshape(theta.shape)
 
 
+def evaluate_grid(theta, s, knots, M, coef, ds=0, dth=0) -> np.ndarray:
+    """``evaluate`` on the tensor grid s × θ (1-D ``s``, ``theta``): (len(s), len(θ)) = B C Fᵀ,
+    the basis evaluated once per height and once per azimuth."""
+    B, F = _bspline(s, knots, ds), _fourier(theta, M, dth)
+    return B @ np.asarray(coef).reshape(B.shape[1], F.shape[1]) @ F.T
+
+
+def design_grid_adjoint(weights, theta, s, knots, M) -> np.ndarray:
+    """Σ_ij w_ij · design row at (θ_j, s_i) on the tensor grid s × θ (``weights`` (len(s),
+    len(θ))): ``design(T, S).T @ w.ravel()`` computed as Bᵀ W F (k major, as ``design``)."""
+    B, F = _bspline(s, knots), _fourier(theta, M)
+    return (B.T @ np.asarray(weights, float) @ F).ravel()
+
+
 def _smooth_step(x: np.ndarray) -> np.ndarray:
     t = np.clip(0.5 * (x + 1.0), 0.0, 1.0)
     return t * t * t * (t * (6 * t - 15) + 10)
@@ -67,32 +81,40 @@ def uniform_knots(lo: float, hi: float, n_intervals: int) -> np.ndarray:
     return np.concatenate([[lo] * 3, inner, [hi] * 3])
 
 
-def _band_steps(theta, s, rho, planes) -> np.ndarray:
-    """band_columns for K planes (K × 4: s0, gx, gy, half width) at N points: K × N × 2."""
+def _band_step_values(theta, s, rho, planes) -> np.ndarray:
+    """The smooth step S(d/w) of K planes (K × 4: s0, gx, gy, half width) at N points: K × N
+    (``band_columns`` is S·(cos θ, sin θ))."""
     s0, gx, gy, w = (planes[:, i:i + 1] for i in range(4))
     c, sn = np.cos(theta)[None], np.sin(theta)[None]
     dist = (s[None] - s0 - rho * (gx * c + gy * sn)) / np.sqrt(1.0 + gx * gx + gy * gy)
-    S = _smooth_step(dist / w)
-    return np.stack([S * c, S * sn], axis=-1)
+    return _smooth_step(dist / w)
 
 
 def band_gains(A, res, lhs_factor, theta, s, rho, planes) -> np.ndarray:
     """How much each candidate shear band (K × 4 planes, as ``band_columns``) lowers a linear
     least-squares fit's objective, its two slip columns added to the design ``A`` (N × n) whose
     normal matrix (with any penalty or constraint rows) has the Cholesky factor ``lhs_factor``
-    and whose residuals are ``res``: qᵀ S⁻¹ q with q = Bᵀ res, S = BᵀB − (AᵀB)ᵀ lhs⁻¹ (AᵀB)."""
+    and whose residuals are ``res``: qᵀ S⁻¹ q with q = Bᵀ res, S = BᵀB − (AᵀB)ᵀ lhs⁻¹ (AᵀB).
+    The two columns are U·cos θ and U·sin θ (U the K × N steps): every product is a matrix
+    product with U."""
     from scipy.linalg import cho_solve
-    B = _band_steps(theta, s, rho, np.atleast_2d(planes))            # K × N × 2
-    K, N = B.shape[:2]
-    q = np.einsum("knj,n->kj", B, res)
-    D = np.einsum("kni,knj->kij", B, B)
-    C = A.T @ B.transpose(1, 0, 2).reshape(N, 2 * K)                  # n × 2K
+    U = _band_step_values(theta, s, rho, np.atleast_2d(planes))     # K × N
+    K = len(U)
+    c, sn = np.cos(theta), np.sin(theta)
+    q = np.stack([U @ (c * res), U @ (sn * res)], axis=1)             # K × 2
+    U2 = U * U
+    D = U2 @ np.column_stack([c * c, c * sn, sn * sn])                # K × (00, 01, 11)
+    C = np.hstack([(A * c[:, None]).T @ U.T, (A * sn[:, None]).T @ U.T])   # n × 2K
     X = cho_solve(lhs_factor, C)
-    S = D - np.einsum("nki,nkj->kij", C.reshape(-1, K, 2), X.reshape(-1, K, 2))
-    det = S[:, 0, 0] * S[:, 1, 1] - S[:, 0, 1] * S[:, 1, 0]
-    ok = det > 1e-12 * np.maximum(D[:, 0, 0] * D[:, 1, 1], 1e-300)
-    inv_q0 = S[:, 1, 1] * q[:, 0] - S[:, 0, 1] * q[:, 1]
-    inv_q1 = -S[:, 1, 0] * q[:, 0] + S[:, 0, 0] * q[:, 1]
+    Cc, Cs, Xc, Xs = C[:, :K], C[:, K:], X[:, :K], X[:, K:]
+    s00 = D[:, 0] - np.einsum("nk,nk->k", Cc, Xc)
+    s01 = D[:, 1] - np.einsum("nk,nk->k", Cc, Xs)
+    s10 = D[:, 1] - np.einsum("nk,nk->k", Cs, Xc)
+    s11 = D[:, 2] - np.einsum("nk,nk->k", Cs, Xs)
+    det = s00 * s11 - s01 * s10
+    ok = det > 1e-12 * np.maximum(D[:, 0] * D[:, 2], 1e-300)
+    inv_q0 = s11 * q[:, 0] - s01 * q[:, 1]
+    inv_q1 = -s10 * q[:, 0] + s00 * q[:, 1]
     return np.where(ok, (q[:, 0] * inv_q0 + q[:, 1] * inv_q1) / np.where(ok, det, 1.0), 0.0)
 
 

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from recon.specimen_geometry import EndFace
-from recon.surface_basis import band_columns, evaluate
+from recon.surface_basis import band_columns, evaluate, evaluate_grid
 
 
 @dataclass(frozen=True)
@@ -95,16 +95,33 @@ class SurfaceModel:
         dZ = evaluate(theta, s, self.map_knots, self.map_order, self.map_coef, 1)
         return 1.0 / np.maximum(dZ, 1e-6)
 
+    def outer_radius_grid(self, theta, s, ds: int = 0, dth: int = 0) -> np.ndarray:
+        """``outer_radius`` on the grid s × θ (1-D arrays): (len(s), len(θ))."""
+        r = evaluate_grid(theta, s, self.knots, self.order, self.coef, ds, dth)
+        if self.band is None or ds or dth:
+            return r
+        T, S = np.meshgrid(theta, s)
+        return r + band_columns(T, S, self.R0_mm + self.t0_mm, self.band) @ np.asarray(self.band_coef)
+
+    def soil_radius_grid(self, theta, s) -> np.ndarray:
+        """``soil_radius`` on the grid s × θ (1-D arrays): (len(s), len(θ))."""
+        dZ = evaluate_grid(theta, s, self.map_knots, self.map_order, self.map_coef, 1)
+        return self._inner_radius(self.outer_radius_grid(theta, s), self.outer_radius_grid(theta, s, ds=1),
+                                  self.outer_radius_grid(theta, s, dth=1), 1.0 / np.maximum(dZ, 1e-6))
+
     def soil_radius(self, theta, s, with_thickness: bool = False):
         """Radius of the membrane's inner surface (the soil's), and optionally the thickness.
 
         r_in = r_out − sec·t with t = t0 R0 / (r_in λz): r_in² − r_out r_in + sec t0 R0/λz = 0.
         """
-        r = self.outer_radius(theta, s)
-        r_s = self.outer_radius(theta, s, ds=1)
-        r_t = self.outer_radius(theta, s, dth=1)
+        return self._inner_radius(self.outer_radius(theta, s), self.outer_radius(theta, s, ds=1),
+                                  self.outer_radius(theta, s, dth=1), self.axial_stretch(theta, s),
+                                  with_thickness)
+
+    def _inner_radius(self, r, r_s, r_t, stretch, with_thickness: bool = False):
+        """``soil_radius`` from the outer radius, its s and θ derivatives and ds/dZ."""
         sec = np.sqrt(1.0 + r_s ** 2 + (r_t / r) ** 2)
-        lam_z = self.axial_stretch(theta, s) * np.sqrt(1.0 + r_s ** 2)
+        lam_z = stretch * np.sqrt(1.0 + r_s ** 2)
         q = sec * self.t0_mm * self.R0_mm / lam_z
         r_in = 0.5 * (r + np.sqrt(np.maximum(r * r - 4.0 * q, 0.0)))
         if with_thickness:

@@ -37,8 +37,7 @@ def soil_volume(model: SurfaceModel, n_theta: int | None = None, nodes_per_inter
     s_lo, s_hi = model.s_bottom, model.s_top
 
     def area(s):
-        T, S = np.meshgrid(th, s)
-        r = model.soil_radius(T, S)
+        r = model.soil_radius_grid(th, s)
         return np.pi * np.mean(r * r, axis=1)
 
     vol = float(ws @ area(sq))

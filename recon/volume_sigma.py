@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from recon.surface_basis import band_columns, design
+from recon.surface_basis import band_columns, design_grid_adjoint
 from recon.surface_model import SurfaceModel
 from recon.targets import TargetLayout
 from recon.volume import volume_quadrature
@@ -22,15 +22,16 @@ def volume_gradient(model: SurfaceModel, n_unknowns: int, nodes_per_interval: in
     a second-order term, left out). Unknowns: the radius coefficients, then the band's 2."""
     th, sq, ws = volume_quadrature(model, None, nodes_per_interval)
     n_theta = len(th)
-    T, S = (x.ravel() for x in np.meshgrid(th, sq))
-    W = np.repeat(ws, n_theta) * (2 * np.pi / n_theta)
-    r = model.outer_radius(T, S)
-    r_in = model.soil_radius(T, S)
+    # on the grid sq × th: the design's columns summed with these weights (Bᵀ W F)
+    r = model.outer_radius_grid(th, sq)
+    r_in = model.soil_radius_grid(th, sq)
     dr_in = r_in / np.maximum(2 * r_in - r, 1e-9)      # d r_in / d r_out at fixed q
-    D = design(T, S, model.knots, model.order)
+    w = ws[:, None] * (2 * np.pi / n_theta) * r_in * dr_in
+    g = design_grid_adjoint(w, th, sq, model.knots, model.order)
     if model.band is not None:
-        D = np.hstack([D, band_columns(T, S, model.R0_mm + model.t0_mm, model.band)])
-    g = (W * r_in * dr_in) @ D
+        T, S = np.meshgrid(th, sq)
+        cols = band_columns(T, S, model.R0_mm + model.t0_mm, model.band)
+        g = np.concatenate([g, np.einsum("st,stj->j", w, cols)])
     return g if len(g) == n_unknowns else np.pad(g, (0, n_unknowns - len(g)))
 
 
