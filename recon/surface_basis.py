@@ -90,32 +90,44 @@ def _band_step_values(theta, s, rho, planes) -> np.ndarray:
     return _smooth_step(dist / w)
 
 
+def band_gain_function(A, res, lhs_factor, theta, s, rho):
+    """``band_gains`` for these data as a function of the planes alone: what does not depend on
+    the plane (the slip columns' azimuth factors, L⁻¹ Aᵀ diag(cos θ) etc.) is computed once."""
+    from scipy.linalg import solve_triangular
+    factor, lower = lhs_factor
+    c, sn = np.cos(theta), np.sin(theta)
+    cr, sr = c * res, sn * res
+    W3 = np.column_stack([c * c, c * sn, sn * sn])
+    # lhs = L Lᵀ (or Uᵀ U): (AᵀB)ᵀ lhs⁻¹ (AᵀB) = ZᵀZ with Z = L⁻¹ Aᵀ B, and Aᵀ B = Aᵀ diag(cos θ) Uᵀ …
+    AcT = np.vstack([(A * c[:, None]).T, (A * sn[:, None]).T])
+    n = A.shape[1]
+    G = np.vstack([solve_triangular(factor, AcT[:n], lower=lower, trans=0 if lower else 1),
+                   solve_triangular(factor, AcT[n:], lower=lower, trans=0 if lower else 1)])
+
+    def gains(planes) -> np.ndarray:
+        U = _band_step_values(theta, s, rho, np.atleast_2d(planes))     # K × N
+        q0, q1 = U @ cr, U @ sr
+        D = (U * U) @ W3                                                # K × (00, 01, 11)
+        Z = G @ U.T                                                     # 2n × K
+        Zc, Zs = Z[:n], Z[n:]
+        s00 = D[:, 0] - np.einsum("nk,nk->k", Zc, Zc)
+        s01 = D[:, 1] - np.einsum("nk,nk->k", Zc, Zs)
+        s11 = D[:, 2] - np.einsum("nk,nk->k", Zs, Zs)
+        det = s00 * s11 - s01 * s01
+        ok = det > 1e-12 * np.maximum(D[:, 0] * D[:, 2], 1e-300)
+        quad = q0 * (s11 * q0 - s01 * q1) + q1 * (s00 * q1 - s01 * q0)
+        return np.where(ok, quad / np.where(ok, det, 1.0), 0.0)
+    return gains
+
+
 def band_gains(A, res, lhs_factor, theta, s, rho, planes) -> np.ndarray:
     """How much each candidate shear band (K × 4 planes, as ``band_columns``) lowers a linear
     least-squares fit's objective, its two slip columns added to the design ``A`` (N × n) whose
     normal matrix (with any penalty or constraint rows) has the Cholesky factor ``lhs_factor``
-    and whose residuals are ``res``: qᵀ S⁻¹ q with q = Bᵀ res, S = BᵀB − (AᵀB)ᵀ lhs⁻¹ (AᵀB).
-    The two columns are U·cos θ and U·sin θ (U the K × N steps): every product is a matrix
-    product with U."""
-    from scipy.linalg import cho_solve
-    U = _band_step_values(theta, s, rho, np.atleast_2d(planes))     # K × N
-    K = len(U)
-    c, sn = np.cos(theta), np.sin(theta)
-    q = np.stack([U @ (c * res), U @ (sn * res)], axis=1)             # K × 2
-    U2 = U * U
-    D = U2 @ np.column_stack([c * c, c * sn, sn * sn])                # K × (00, 01, 11)
-    C = np.hstack([(A * c[:, None]).T @ U.T, (A * sn[:, None]).T @ U.T])   # n × 2K
-    X = cho_solve(lhs_factor, C)
-    Cc, Cs, Xc, Xs = C[:, :K], C[:, K:], X[:, :K], X[:, K:]
-    s00 = D[:, 0] - np.einsum("nk,nk->k", Cc, Xc)
-    s01 = D[:, 1] - np.einsum("nk,nk->k", Cc, Xs)
-    s10 = D[:, 1] - np.einsum("nk,nk->k", Cs, Xc)
-    s11 = D[:, 2] - np.einsum("nk,nk->k", Cs, Xs)
-    det = s00 * s11 - s01 * s10
-    ok = det > 1e-12 * np.maximum(D[:, 0] * D[:, 2], 1e-300)
-    inv_q0 = s11 * q[:, 0] - s01 * q[:, 1]
-    inv_q1 = -s10 * q[:, 0] + s00 * q[:, 1]
-    return np.where(ok, (q[:, 0] * inv_q0 + q[:, 1] * inv_q1) / np.where(ok, det, 1.0), 0.0)
+    (``scipy.linalg.cho_factor``) and whose residuals are ``res``: qᵀ S⁻¹ q with q = Bᵀ res,
+    S = BᵀB − (AᵀB)ᵀ lhs⁻¹ (AᵀB). The two columns are U·cos θ and U·sin θ (U the K × N
+    steps): every product is a matrix product with U."""
+    return band_gain_function(A, res, lhs_factor, theta, s, rho)(planes)
 
 
 def _column_steps(theta, s, res, columns: int, w: float, s_range):
@@ -160,13 +172,12 @@ def _planes(s0, dip_deg, az_deg, w) -> np.ndarray:
     return np.column_stack([S0, np.tan(D) * np.cos(Z), np.tan(D) * np.sin(Z), np.full(len(S0), w)])
 
 
-def _grid_seeds(A, res, lhs_factor, theta, s, rho, s_range, w, n: int):
+def _grid_seeds(gain_of, s_range, w, n: int):
     """The ``n`` best distinct planes of a coarse grid (height on the axis every 4 mm, dip
     0–65°, dip direction every 30°), each then the best of a finer grid around it (± 2 mm,
     ± 5° of dip, ± 10° of direction): the gain's peak is ~1° of dip and ~1 mm wide."""
     def gains(planes):
-        return np.concatenate([band_gains(A, res, lhs_factor, theta, s, rho, planes[i:i + 256])
-                               for i in range(0, len(planes), 256)])
+        return np.concatenate([gain_of(planes[i:i + 256]) for i in range(0, len(planes), 256)])
     s0s = np.arange(s_range[0] + 2.0, s_range[1] - 1.0, 4.0)
     coarse = np.vstack([_planes(s0s, [0.0], [0.0], w),
                         _planes(s0s, [15.0, 30.0, 45.0, 55.0, 65.0], np.arange(0.0, 360.0, 30.0), w)])
@@ -222,13 +233,14 @@ def search_band(A, res, lhs_factor, theta, s, rho, s_range, columns: int,
     best seeds Nelder–Mead starts from."""
     from scipy.optimize import minimize
     w = half_width_mm
-    seeds = _grid_seeds(A, res, lhs_factor, theta, s, rho, s_range, w, grid_seeds)
+    gain_of = band_gain_function(A, res, lhs_factor, theta, s, rho)
+    seeds = _grid_seeds(gain_of, s_range, w, grid_seeds)
     col = _column_seed(theta, s, res, columns, rho, s_range, w)
     if col is not None:
         seeds.append(col)
     if not seeds:
         return (0.0, 0.0, 0.0, w), 0.0
-    g0 = band_gains(A, res, lhs_factor, theta, s, rho, np.array([[*x, w] for x in seeds]))
+    g0 = gain_of(np.array([[*x, w] for x in seeds]))
     if g0.max() < min_share * float(res @ res):
         k = int(np.argmax(g0))
         return (float(seeds[k][0]), float(seeds[k][1]), float(seeds[k][2]), w), float(g0[k])
@@ -236,7 +248,7 @@ def search_band(A, res, lhs_factor, theta, s, rho, s_range, columns: int,
     seeds = [seeds[k] for k in np.argsort(g0)[::-1][:polish]]
 
     def neg(x):
-        return -float(band_gains(A, res, lhs_factor, theta, s, rho, np.array([[*x, w]]))[0])
+        return -float(gain_of(np.array([[*x, w]]))[0])
 
     best = (np.zeros(3), 0.0)
     for x0 in seeds:
