@@ -1,21 +1,24 @@
 """ChArUco membrane corners in one image, from the refined corners of the markers round them.
 
-Each inner chessboard corner touches two diagonal marker squares. The corner is predicted from
-the homography of those two markers' eight refined corners, or of the one marker's four when
-only one is seen (local only: the sheet is curved and refracted, so no global planar fit), and
-refined as the crossing of the two chessboard edges through it, each fitted over both sides of
-the corner (``recon.edge_fit``): as one smooth quadratic, or as two quadratics meeting at the
-corner when an F-test says the edge is folded there (a shear band). A corner is dropped, and
-counted in ``CornerStats``, when its two markers disagree about it, its neighbourhood is too
-foreshortened for the edge windows (near the silhouette), an edge fit fails (occlusion), or one
-half-edge fitted on its own misses the corner (a step in the sheet right next to it).
+Each inner chessboard corner touches two diagonal marker squares. The corner is predicted by a
+local map of those two markers' eight refined corners — a quadratic polynomial, which follows
+the curved, refracted sheet (a homography through them misses by 2–5 px at full resolution;
+``recon.local_maps``) — or by the homography of the one marker's four when only one is seen
+(no global planar fit), and refined as the crossing of the two chessboard edges through it, each
+fitted over both sides of the corner (``recon.edge_fit``): as one smooth quadratic, or as two
+quadratics meeting at the corner when an F-test says the edge is folded there (a shear band). A
+corner is dropped, and counted in ``CornerStats``, when its two markers disagree about it, its
+neighbourhood is too foreshortened for the edge windows (near the silhouette), an edge fit fails
+(occlusion), or one half-edge fitted on its own misses the corner (a step in the sheet right
+next to it).
 
 Next to a shear band the markers round a corner are often lost (their edges bend) and the long
 edge windows straddle the band. A corner not kept so is tried again: predicted from the already
-measured X-corners round it (a local homography of ≥ 5 of its 8 neighbours) where they are
-there, else from its markers, and refined with edge windows reaching only ``SHORT_REACH`` and
-``SHORTER_REACH`` of a square; kept only where both pass every test above and agree within
-``REACH_AGREE_PX`` (an edge that bends within the reach moves the two crossings apart).
+measured X-corners round it (a local quadratic through ≥ 7 of its 8 neighbours, a homography
+through 5 or 6) where they are there, else from its markers, and refined with edge windows
+reaching only ``SHORT_REACH`` and ``SHORTER_REACH`` of a square; kept only where both pass every
+test above and agree within ``REACH_AGREE_PX`` (an edge that bends within the reach moves the
+two crossings apart).
 
 Board mm: x right, y down (OpenCV ``CharucoBoard``); pixels: OpenCV's.
 """
@@ -27,6 +30,7 @@ import numpy as np
 
 from recon.edge_fit import (HW_MAX, HW_MIN, KINKED_QUAD, QUAD, Curves, basis, edge_points,
                             fit_curves, frame, intersect, reject_rough, sample_segments)
+from recon.local_maps import LocalMaps, apply_homographies, homographies
 from recon.targets import TargetLayout
 
 XC_NARROW_PX = 4.0           # X-corners with less white margin (px) get 1-px windows: only
@@ -92,50 +96,6 @@ def board_geometry(layout: TargetLayout) -> BoardGeometry:
                          neighbours)
 
 
-def _homographies(src, dst, w=None):
-    """Batched DLT homographies src → dst: (K, P, 2) each, P ≥ 4, Hartley-normalised; w (K, P)
-    0/1 leaves points out (their coordinates must still be finite)."""
-    w = np.ones(src.shape[:2]) if w is None else np.asarray(w, float)
-    wn = w / np.maximum(w.sum(1, keepdims=True), 1e-12)
-
-    def norm(x):
-        m = (x * wn[..., None]).sum(1, keepdims=True)
-        s = np.sqrt(2.0) / np.maximum((np.linalg.norm(x - m, axis=2) * wn).sum(1), 1e-12)
-        T = np.zeros((len(x), 3, 3))
-        T[:, 0, 0] = T[:, 1, 1] = s
-        T[:, :2, 2] = -s[:, None] * m[:, 0]
-        T[:, 2, 2] = 1.0
-        return (x - m) * s[:, None, None], T
-
-    xs, Ts = norm(src)
-    xd, Td = norm(dst)
-    K, P, _ = xs.shape
-    one, zero = np.ones((K, P)), np.zeros((K, P))
-    X, Y = xs[..., 0], xs[..., 1]
-    u, v = xd[..., 0], xd[..., 1]
-    r1 = np.stack([X, Y, one, zero, zero, zero, -u * X, -u * Y, -u], -1)
-    r2 = np.stack([zero, zero, zero, X, Y, one, -v * X, -v * Y, -v], -1)
-    A = np.concatenate([r1, r2], 1) * np.concatenate([w, w], 1)[..., None]
-    h = np.linalg.svd(A)[2][:, -1].reshape(K, 3, 3)
-    Hm = np.linalg.inv(Td) @ h @ Ts
-    return Hm / Hm[:, 2:3, 2:3]
-
-
-def _apply(Hm, x):
-    """Homographies (K, 3, 3) applied to points (K, ..., 2)."""
-    shp = x.shape
-    xx = x.reshape(len(x), -1, 2)
-    p = np.einsum("kij,knj->kni", Hm[:, :, :2], xx) + Hm[:, None, :, 2]
-    return (p[..., :2] / p[..., 2:3]).reshape(shp)
-
-
-def _jacobian(Hm, x):
-    """d(px)/d(mm) of homographies (K, 3, 3) at points (K, 2)."""
-    p = np.einsum("kij,kj->ki", Hm[:, :, :2], x) + Hm[:, :, 2]
-    uv = p[:, :2] / p[:, 2:3]
-    return (Hm[:, :2, :2] - uv[:, :, None] * Hm[:, None, 2, :2]) / p[:, 2, None, None]
-
-
 @dataclass(frozen=True)
 class CornerStats:
     """What happened to the board corners of one image (the drop counts are of corners lost for
@@ -154,7 +114,7 @@ def _marker_predictions(board: BoardGeometry, markers: dict[int, np.ndarray]):
     """Corners next to a detected marker, with the local homography (board mm → px) of their
     two diagonal markers (or the one seen), and whether that prediction can be trusted.
 
-    Returns (cand (K,), H (K, 3, 3), pair (K,), agree (K,))."""
+    Returns (cand (K,), LocalMaps (K), pair (K,), agree (K,))."""
     index = {int(i): k for k, i in enumerate(board.marker_ids)}
     have = np.zeros(len(board.marker_ids), bool)
     det = np.full((len(board.marker_ids), 4, 2), np.nan)
@@ -169,44 +129,46 @@ def _marker_predictions(board: BoardGeometry, markers: dict[int, np.ndarray]):
         return cand, np.zeros((0, 3, 3)), np.zeros(0, bool), np.zeros(0, bool)
     cmm = board.corners_mm[cand]
     ia, ib = board.diagonal[cand, 0], board.diagonal[cand, 1]
-    # each marker alone (one homography per marker seen), and (where both are seen) the pair,
-    # predict the corner
+    # each marker alone (one homography per marker seen) and, where both are seen, the pair (a
+    # quadratic through their 8 corners: it follows the sheet's bow) predict the corner
     H_one = np.tile(np.eye(3), (len(board.marker_ids), 1, 1))
-    H_one[have] = _homographies(board.marker_mm[have], det[have])
+    H_one[have] = homographies(board.marker_mm[have], det[have])
     Ha, Hb = H_one[ia], H_one[ib]
     pair = n_have[cand] == 2
-    Hm = np.where(have[ia][:, None, None], Ha, Hb)
+    Hm = LocalMaps.from_homographies(np.where(have[ia][:, None, None], Ha, Hb))
     if pair.any():
         src = np.concatenate([board.marker_mm[ia[pair]], board.marker_mm[ib[pair]]], 1)
-        Hm[pair] = _homographies(src, np.concatenate([det[ia[pair]], det[ib[pair]]], 1))
-    p0 = _apply(Hm, cmm)
-    sv = np.linalg.svd(_jacobian(Hm, cmm), compute_uv=False)
-    pa, pb = _apply(Ha, cmm), _apply(Hb, cmm)
+        dst = np.concatenate([det[ia[pair]], det[ib[pair]]], 1)
+        Hm = Hm.put(np.nonzero(pair)[0], LocalMaps.fit(src, dst, quad=np.ones(pair.sum(), bool)))
+    p0 = Hm.apply(cmm)
+    sv = np.linalg.svd(Hm.jacobian(cmm), compute_uv=False)
+    pa, pb = apply_homographies(Ha, cmm), apply_homographies(Hb, cmm)
     disagree = np.where(pair, np.maximum(np.linalg.norm(pa - p0, axis=1),
                                          np.linalg.norm(pb - p0, axis=1)), 0.0)
     return cand, Hm, pair, disagree <= 0.15 * board.square_mm * sv[:, 1]
 
 
 def _neighbour_predictions(board: BoardGeometry, found_ids, found_pts, todo):
-    """Homographies (board mm → px) of the measured X-corners round each corner of ``todo``
+    """Local maps (board mm → px) through the measured X-corners round each corner of ``todo``
     where ≥ NEIGHBOURS_MIN of its 8 neighbours were measured and fit one within 0.15 of a
-    square. Returns (which of todo (T,), H (T, 3, 3))."""
+    square: quadratic where ≥ 7 were, else a homography. Returns (which of todo (T,),
+    LocalMaps (T))."""
     pos = np.full((len(board.corners_mm) + 1, 2), np.nan)      # row −1: no neighbour
     pos[found_ids] = found_pts
     nb = board.neighbours[todo]
     w = np.isfinite(pos[nb]).all(2)
     use = w.sum(1) >= NEIGHBOURS_MIN
-    H = np.zeros((len(todo), 3, 3))
+    maps = LocalMaps.identity(len(todo))
     if use.any():
         src = board.corners_mm[np.where(w, nb, 0)[use]]
         dst = np.where(w[use][..., None], pos[nb[use]], 0.0)
-        Hn = _homographies(src, dst, w[use])
-        res = np.where(w[use], np.linalg.norm(_apply(Hn, src) - dst, axis=2), 0.0).max(1)
-        sv = np.linalg.svd(_jacobian(Hn, board.corners_mm[todo[use]]), compute_uv=False)
+        Mn = LocalMaps.fit(src, dst, w[use], quad=np.ones(int(use.sum()), bool))
+        res = np.where(w[use], np.linalg.norm(Mn.apply(src) - dst, axis=2), 0.0).max(1)
+        sv = np.linalg.svd(Mn.jacobian(board.corners_mm[todo[use]]), compute_uv=False)
         fit = res <= 0.15 * board.square_mm * sv[:, 1]
-        H[use] = Hn
+        maps = maps.put(np.nonzero(use)[0], Mn)
         use[use] = fit
-    return use, H
+    return use, maps
 
 
 def refine_charuco_corners(img: np.ndarray, board: BoardGeometry, markers: dict[int, np.ndarray]):
@@ -234,9 +196,9 @@ def refine_charuco_corners(img: np.ndarray, board: BoardGeometry, markers: dict[
         by_nb, Hn = _neighbour_predictions(board, np.array(ids, int), np.array(pts), todo)
         j = slot[todo]
         by_mk = ~by_nb & (j >= 0) & first[todo]
-        Hn[by_mk] = Hm[j[by_mk]]
+        Hn = Hn.put(np.nonzero(by_mk)[0], Hm.take(j[by_mk]))
         tried[todo] = np.maximum(n_nb[todo], 1)
-        todo, Hn = todo[by_nb | by_mk], Hn[by_nb | by_mk]
+        todo, Hn = todo[by_nb | by_mk], Hn.take(by_nb | by_mk)
         if len(todo) == 0:
             break
         back, p = _retry(img, board, todo, Hn, r1.rms_median)
@@ -260,14 +222,10 @@ def _retry(img, board, cand, Hm, rms_median):
     the two reaches from there, kept where both pass and agree. Returns (kept (K,), points)."""
     ok = np.ones(len(cand), bool)
     r0 = _refine(img, board, cand, Hm, SHORT_REACH, ok, rms_median)
-    shift = np.where(r0.near[:, None], r0.p - _apply(Hm, board.corners_mm[cand]), 0.0)
-    T = np.tile(np.eye(3), (len(cand), 1, 1))
-    T[:, :2, 2] = shift
-    Hs = T @ Hm
+    Hs = Hm.shifted(np.where(r0.near[:, None], r0.p - Hm.apply(board.corners_mm[cand]), 0.0))
     K = len(cand)
     reach = np.repeat([SHORT_REACH, SHORTER_REACH], K)      # both reaches in one pass
-    ab = _refine(img, board, np.tile(cand, 2), np.tile(Hs, (2, 1, 1)), reach, np.tile(ok, 2),
-                 rms_median)
+    ab = _refine(img, board, np.tile(cand, 2), Hs.tile(2), reach, np.tile(ok, 2), rms_median)
     pa, pb = ab.p[:K], ab.p[K:]
     return ab.fine[:K] & ab.fine[K:] & (np.linalg.norm(pa - pb, axis=1) <= REACH_AGREE_PX), pa
 
@@ -292,8 +250,8 @@ def _refine(img, board: BoardGeometry, cand, Hm, reach, agree, rms_median=None):
     K0 = len(cand)
     reach = np.broadcast_to(np.asarray(reach, float), (K0,))
     cmm = board.corners_mm[cand]
-    p0 = _apply(Hm, cmm)
-    J = _jacobian(Hm, cmm)
+    p0 = Hm.apply(cmm)
+    J = Hm.jacobian(cmm)
     sv = np.linalg.svd(J, compute_uv=False)            # px per mm, (K, 2) descending
     s, mk = board.square_mm, board.marker_size_mm
     margin_px = 0.5 * (s - mk) * sv[:, 1]
@@ -307,7 +265,8 @@ def _refine(img, board: BoardGeometry, cand, Hm, reach, agree, rms_median=None):
     if not reliable.any():
         return _Refined(out_p, reliable, *flags, np.nan)
     idx = np.nonzero(reliable)[0]
-    Hm, p0, J, sv, margin_px, reach = (x[reliable] for x in (Hm, p0, J, sv, margin_px, reach))
+    Hm = Hm.take(reliable)
+    p0, J, sv, margin_px, reach = (x[reliable] for x in (p0, J, sv, margin_px, reach))
     cmm = cmm[reliable]
     K = len(idx)
     hw = np.clip(np.floor(margin_px - 2.0), HW_MIN, HW_MAX).astype(np.int64)
@@ -315,9 +274,9 @@ def _refine(img, board: BoardGeometry, cand, Hm, reach, agree, rms_median=None):
     # half-edges: index (k, e, h) → k*4 + e*2 + h, from the corner outwards
     ends = cmm[:, None, None, :] + (np.array([-1.0, 1.0])[None, None, :, None]
                                     * reach[:, None, None, None] * s * e_axes[None, :, None, :])
-    b = _apply(Hm, ends).reshape(-1, 2)
+    b = Hm.apply(ends).reshape(-1, 2)
     a = np.repeat(p0, 4, 0)
-    full = _apply(Hm, cmm[:, None, None, :] + np.array([-1.0, 1.0])[None, None, :, None] * s
+    full = Hm.apply(cmm[:, None, None, :] + np.array([-1.0, 1.0])[None, None, :, None] * s
                   * e_axes[None, :, None, :])      # (K, 2, 2, 2) whole edges, for their chords
     tx = full[:, 0, 1] - full[:, 0, 0]
     ty = full[:, 1, 1] - full[:, 1, 0]
