@@ -23,7 +23,7 @@ import numpy as np
 
 from recon.camera import CameraModel, Pose
 from recon.cell import CellQuadric
-from recon.triangulate import Linearisation, accumulate_normals, linearise
+from recon.triangulate import Linearisation, accumulate_normals, linearise, sum_rows
 
 # parameter → forward-difference step (its unit: mm for the wall, 1 for the indices)
 RIG_PARAMETERS = {"wall_mm": 0.05, "n_acrylic": 1e-3, "n_water": 1e-3, "n_air": 1e-4}
@@ -93,8 +93,7 @@ def rig_sensitivities(points: np.ndarray, image_index: np.ndarray, point_index: 
     shift, Hpw_wall, Jw = {}, None, None
     for name, Jp in r_p.items():
         Jp = np.where(use[:, None], Jp, 0.0)
-        Hpw = np.zeros((P, 3))
-        np.add.at(Hpw, pidx, np.einsum("mki,mk->mi", J0, Jp))
+        Hpw = sum_rows(np.einsum("mki,mk->mi", J0, Jp), pidx, P)
         Hpw[~ok] = 0.0
         shift[name] = -np.einsum("pij,pj->pi", Hinv, Hpw)
         if name == "wall_mm":

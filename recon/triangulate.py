@@ -319,12 +319,18 @@ def linearise(Xo, uv, camera, Rs, Cs, cell, ns, dirs0, with_jacobian: bool = Tru
 
 def accumulate_normals(J, r, w, pidx, P):
     """Per-point normal equations of weighted sightings: (P, 3, 3) Σ wJᵀJ, (P, 3) Σ wJᵀr, counts."""
-    Hpp = np.zeros((P, 3, 3))
-    gp = np.zeros((P, 3))
-    np.add.at(Hpp, pidx, w[:, None, None] * np.einsum("mki,mkj->mij", J, J))
-    np.add.at(gp, pidx, w[:, None] * np.einsum("mki,mk->mi", J, r))
+    Hpp = sum_rows(w[:, None, None] * np.einsum("mki,mkj->mij", J, J), pidx, P)
+    gp = sum_rows(w[:, None] * np.einsum("mki,mk->mi", J, r), pidx, P)
     n = np.bincount(pidx, weights=(w > 0).astype(float), minlength=P).astype(int)
     return Hpp, gp, n
+
+
+def sum_rows(values: np.ndarray, index: np.ndarray, n: int) -> np.ndarray:
+    """Σ of the rows of ``values`` (M, …) per ``index`` (M,) in 0..n−1: ``np.add.at`` into
+    zeros, in the same order, by one ``np.bincount`` per component (several times faster)."""
+    flat = values.reshape(len(values), -1)
+    out = np.stack([np.bincount(index, weights=flat[:, j], minlength=n) for j in range(flat.shape[1])], 1)
+    return out.reshape((n,) + values.shape[1:])
 
 
 def _cell_jacobian(Xo, camera, Rs, Cs, cell, ns, dirs, z_ref, h, r, uv):
