@@ -41,6 +41,7 @@ REACH = 0.65                 # X-corner edges are sampled out to this fraction o
 SHORT_REACH, SHORTER_REACH = 0.3, 0.2   # the retry's two reaches (fractions of a square)
 REACH_AGREE_PX = 0.03        # the retry's two crossings must agree within this (px)
 NEIGHBOURS_MIN = 5           # measured neighbours (of 8) for a prediction from X-corners
+NEIGHBOURS_QUAD = 7          # … for a quadratic one (else a homography)
 RETRY_ROUNDS = 3             # retry rounds, each from the neighbours found so far: a chain of
                              # corners along a band needs them (test_recon_detect); on rendered
                              # sets rounds 2–3 find 0–2 corners per image, 1.2–1.6 s of 48 images
@@ -151,7 +152,7 @@ def _marker_predictions(board: BoardGeometry, markers: dict[int, np.ndarray]):
 def _neighbour_predictions(board: BoardGeometry, found_ids, found_pts, todo):
     """Local maps (board mm → px) through the measured X-corners round each corner of ``todo``
     where ≥ NEIGHBOURS_MIN of its 8 neighbours were measured and fit one within 0.15 of a
-    square: quadratic where ≥ 7 were, else a homography. Returns (which of todo (T,),
+    square: quadratic where ≥ NEIGHBOURS_QUAD were, else a homography. Returns (which of todo (T,),
     LocalMaps (T))."""
     pos = np.full((len(board.corners_mm) + 1, 2), np.nan)      # row −1: no neighbour
     pos[found_ids] = found_pts
@@ -162,7 +163,7 @@ def _neighbour_predictions(board: BoardGeometry, found_ids, found_pts, todo):
     if use.any():
         src = board.corners_mm[np.where(w, nb, 0)[use]]
         dst = np.where(w[use][..., None], pos[nb[use]], 0.0)
-        Mn = LocalMaps.fit(src, dst, w[use], quad=np.ones(int(use.sum()), bool))
+        Mn = LocalMaps.fit(src, dst, w[use], quad=w[use].sum(1) >= NEIGHBOURS_QUAD)
         res = np.where(w[use], np.linalg.norm(Mn.apply(src) - dst, axis=2), 0.0).max(1)
         sv = np.linalg.svd(Mn.jacobian(board.corners_mm[todo[use]]), compute_uv=False)
         fit = res <= 0.15 * board.square_mm * sv[:, 1]
