@@ -23,6 +23,7 @@ import numpy as np
 
 from recon.camera import CameraModel, Pose
 from recon.cell import CellQuadric, WallSurface
+from recon.refraction_kernels import newton_rays
 from recon.rig import CellNominal
 
 
@@ -226,80 +227,24 @@ def project_through_cell(points_in_water: np.ndarray, camera_centre: np.ndarray,
     e1, e2 = _tangent_basis_T(d0)
     inside = P[0] * P[0] + P[1] * P[1] < cell.inner().s(P[2])
 
-    def residual(idx, uv_sub):
-        d = _unit_T(d0[:, idx] + uv_sub[0] * e1[:, idx] + uv_sub[1] * e2[:, idx])
-        tr = _trace_T(Cc[:, idx], d, cell, ns)
-        m = P[:, idx] - tr.inner
-        m = m - _dot_T(m, tr.dir_water) * tr.dir_water
-        return np.stack([_dot_T(m, e1[:, idx]), _dot_T(m, e2[:, idx])]), tr
-
-    def jacobian(idx, uv_sub, g_sub):
-        """Forward-difference 2×2 Jacobian of the miss w.r.t. the tangent coordinates,
-        as (J11, J12, J21, J22) rows."""
-        cols = []
-        for k in range(2):
-            du = uv_sub.copy()
-            du[k] += h
-            cols.append((residual(idx, du)[0] - g_sub) / h)
-        return cols[0][0], cols[1][0], cols[0][1], cols[1][1]
-
-    h = 1e-7
-    uv = np.zeros((2, N))
-    g, tr = residual(slice(None), uv)
-    tr = WallTrace(*(np.array(a) for a in tr))
-    active = inside & tr.valid
-    # the 2×2 Jacobian is kept (chord Newton) until the direction has moved more than
-    # ``reuse`` rad from where it was taken: one trace per iteration instead of three
-    Jm = np.zeros((4, N))
-    uv_J = np.full((2, N), np.inf)
-    reuse = 1e-5
-    for _ in range(max_iterations):
-        idx = np.nonzero(active & (np.abs(g).max(0) > tol_mm))[0]
-        if len(idx) == 0:
-            break
-        sub, g_sub = uv[:, idx], g[:, idx]
-        stale = idx[np.abs(uv_J[:, idx] - sub).max(0) > reuse]
-        if len(stale):
-            Jm[:, stale] = jacobian(stale, uv[:, stale], g[:, stale])
-            uv_J[:, stale] = uv[:, stale]
-        a, b, c, d = Jm[:, idx]
-        det = a * d - b * c
-        with np.errstate(invalid="ignore", divide="ignore"):
-            step = -np.stack([d * g_sub[0] - b * g_sub[1], -c * g_sub[0] + a * g_sub[1]]) / det
-        bad = ~np.all(np.isfinite(step), axis=0)
-        step[:, bad] = 0.0
-        active[idx[bad]] = False
-        # backtrack where the step does not reduce the miss (grazing rays)
-        lam = np.ones(len(idx))
-        g_old = np.hypot(*g_sub)
-        g_new, tr_new = residual(idx, sub + step)
-        for _ in range(6):
-            worse = ~(np.hypot(*g_new) <= g_old) & ~bad
-            if not worse.any():
-                break
-            lam[worse] *= 0.5
-            wi = np.nonzero(worse)[0]
-            g_w, tr_w = residual(idx[wi], sub[:, wi] + lam[wi] * step[:, wi])
-            g_new[:, wi] = g_w
-            for x, y in zip(tr_new, tr_w):
-                x[..., wi] = y
-        uv[:, idx] = sub + lam * step
-        g[:, idx] = g_new
-        for x, y in zip(tr, tr_new):
-            x[..., idx] = y
-        active[idx[~tr_new.valid]] = False
+    # per sighting, compiled: Newton on the miss with a forward-difference Jacobian (step 1e-7)
+    # kept until the direction has moved 1e-5 rad (chord Newton: one trace per iteration instead
+    # of three), backtracking, and the Jacobian at the solution (recon.refraction_kernels)
+    outer_w, inner_w = cell.outer(), cell.inner()
+    zr = cell.z_range_mm
+    walls = np.array([outer_w.A, outer_w.B, outer_w.C, inner_w.A, inner_w.B, inner_w.C,
+                      *cell.R[2], cell.centre[2], 0.0 if zr is None else 1.0,
+                      *(zr if zr is not None else (0.0, 0.0)), *ns], float)
+    uv, g, outer_l, inner_l, water_l, valid, Jm = newton_rays(
+        *(np.ascontiguousarray(a) for a in (P, Cc, d0, e1, e2)), inside, walls, float(tol_mm),
+        int(max_iterations), 1e-7, 1e-5, bool(with_jacobian))
+    tr = WallTrace(outer_l, inner_l, None, water_l, valid, None)
     d_un = d0 + uv[0] * e1 + uv[1] * e2
     d_local = _unit_T(d_un)
     miss = np.hypot(*g)
-    ahead = _dot_T(P - tr.inner, tr.dir_water) > 0
-    valid = active & tr.valid & ahead & (miss < max(1e3 * tol_mm, 1e-6))
     ddir = None
     if with_jacobian:
         # implicit function: g(uv, P) = Eᵀ (I − w wᵀ)(P − Q_in) = 0 ⇒ duv/dP = −J⁻¹ Eᵀ (I − w wᵀ)
-        vi = np.nonzero(valid)[0]
-        stale = vi[np.abs(uv_J[:, vi] - uv[:, vi]).max(0) > 0.1 * reuse]
-        if len(stale):
-            Jm[:, stale] = jacobian(stale, uv[:, stale], g[:, stale])
         a, b, c, d = np.where(valid, Jm, np.array([[1.0], [0.0], [0.0], [1.0]]))
         det = a * d - b * c
         Jinv = ((d / det, -b / det), (-c / det, a / det))

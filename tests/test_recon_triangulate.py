@@ -157,6 +157,26 @@ def test_forward_model_inverts_the_backward_trace():
             assert np.nanmax(np.abs(num - res.ddir_dpoint[:, :, k])) < 1e-8
 
 
+def test_forward_model_keeps_to_the_tubes_height_range_like_the_backward_trace():
+    """The compiled forward model (recon.refraction_kernels) and the array backward trace agree
+    on which paths cross a wall beyond the tube's ends (z_range_mm), as on everything else."""
+    from dataclasses import replace
+    cell = replace(_cell(), z_range_mm=(20.0, 110.0))
+    poses = _ring_cameras(2, [600.0], [0.0, 160.0])
+    P = _membrane_points(400, np.random.default_rng(5))
+    for pose in poses:
+        res = project_through_cell(P, pose.centre, cell, NS)
+        _, _, ok = trace_into_water(pose.centre, res.dirs_air, cell, *NS)
+        free = project_through_cell(P, pose.centre, replace(cell, z_range_mm=None), NS)
+        assert np.all(res.valid == ok)
+        # the range costs paths (the same as without it where it is kept), and every path kept
+        # crosses both walls within it
+        assert not np.any(res.valid & ~free.valid) and 0.05 < np.mean(free.valid & ~res.valid) < 0.6
+        assert np.allclose(res.dirs_air[res.valid], free.dirs_air[res.valid], atol=1e-12)
+        z = np.concatenate([res.outer_points[res.valid, 2], res.inner_points[res.valid, 2]])
+        assert np.all((z >= 20) & (z <= 110))
+
+
 # ----------------------------------------------------------------------------------------------
 # Triangulation on a synthetic scene
 # ----------------------------------------------------------------------------------------------
