@@ -168,3 +168,12 @@ def test_a_set_of_another_world_is_judged_only_when_the_difference_is_accepted(t
     write_stamp(other_layout, 0.5, tmp_path, "test")
     with pytest.raises(StaleSet):
         check_stamp(sc, 0.5, tmp_path, accept_world=("cell.wall_mm",))
+
+
+def test_the_water_index_pair_differs_only_in_the_water():
+    a, b = SCENARIOS["water_index_charuco"], SCENARIOS["water_index_charuco_ref"]
+    assert a.world.cell.n_water - a.rig.cell.n_water == pytest.approx(1e-4)
+    assert b.world.cell.n_water == b.rig.cell.n_water
+    same = dataclasses.replace(a.world, cell=dataclasses.replace(a.world.cell,
+                                                                n_water=b.world.cell.n_water))
+    assert same == b.world and a.layout == b.layout and a.rig == b.rig

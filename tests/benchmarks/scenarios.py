@@ -29,6 +29,8 @@ Scenarios (``SCENARIOS``):
   markers, 12/20-marker end rings of other sizes, other cell stickers and posts, 18 stations × 3
   camera heights. ``unseen_charuco6x6`` — a DICT_6X6_1000 ChArUco sheet of 22 × 12 squares of
   10.22 mm with 7.6 mm markers, 30 stations × 2 heights. Both on the sheared sand.
+- ``water_index_charuco`` — the sheared sand with the cell's water at n = 1.3331 while the rig
+  file says 1.333 (≈ 1 °C); ``water_index_charuco_ref`` is the same world with 1.333.
 
 Lengths mm, angles degrees, pressures kPa.
 """
@@ -236,6 +238,17 @@ def _build() -> dict[str, Scenario]:
         out[f"eccentric_{style}"] = Scenario(
             f"eccentric_{style}", "sheared sand 4 mm off the cell axis, tilted 1°; cell tilted 0.5°",
             eccentric_world(), shipped_layout(style), default_rig(), SHEARED_SAND)
+    # the water's index off the rig file's by 0.0001 (≈ 1 °C, the rig file's stated σ): the
+    # largest sensitivity (≈ −0.1 % of volume per 0.001) against a real error; the _ref twin has
+    # the lab's 1.333 (everything else identical), so the pair measures the shift itself
+    for name, n_w in (("water_index_charuco", LAB_N_WATER + 0.0001),
+                      ("water_index_charuco_ref", LAB_N_WATER)):
+        base = WorldConfig()
+        world = replace(base, cell=replace(base.cell, wall_mm=SAND_CELL_WALL_MM, n_water=n_w),
+                        rig=replace(base.rig, seed=31))
+        out[name] = Scenario(
+            name, f"sheared sand, water index {n_w:.4f} (rig file: {LAB_N_WATER})", world,
+            shipped_layout("charuco"), default_rig(), SHEARED_SAND)
     out["unseen_aruco4x4"] = Scenario(
         "unseen_aruco4x4", "sheared sand, DICT_4X4_1000 ArUco 13×18, 18 stations × 3 heights",
         unseen_world(18, (12.0, 68.5, 125.0), seed=21), unseen_aruco_layout(), default_rig(),
