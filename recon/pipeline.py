@@ -290,6 +290,11 @@ def reconstruct(detections: list[ImageDetections], camera: CameraModel, layout: 
                               shear_band="auto" if options.find_shear_band else None)
     timings["surface"] = time.perf_counter() - t
     warnings += list(surf.warnings)
+    for k in surf.in_band:
+        if k in points:
+            del points[k]
+            corner_points.pop(k, None)
+            unresolved[k] = "inside the shear band (sheared sheet: not a material point's image)"
     # the pedestal and cap are rigid parts of known size: a refractive index or wall thickness
     # that is wrong scales the water side of the reconstruction and shows here first
     nominal_r = rig.specimen.ring_radius_mm

@@ -83,6 +83,9 @@ class SurfaceResult:
     fourier_order: int = 0
     # ∂V/∂X (mm²) of every point the volume depends on (``volume_sigma.point_volume_gradient``)
     volume_gradient: dict[str, np.ndarray] | None = None
+    # membrane targets inside a shear band found by "auto" (left out of the fit: not material
+    # points there)
+    in_band: tuple[str, ...] = ()
 
     def volume_change(self, shift: dict[str, np.ndarray]) -> float:
         """The soil volume's first-order change (mm³) when points move by ``shift`` (key → mm)."""
@@ -123,7 +126,8 @@ def fit_surface(points: dict[str, np.ndarray], layout: TargetLayout, specimen: S
     surface, which the targets' row spacing cannot resolve on its own (see the module notes).
     "auto": the band is searched for in the smooth fit's residuals and modelled if it removes
     more than ``band_accept`` of their squares and more than ``band_floor_mm`` RMS over the
-    points (a warning says so; the jackknife σ then holds the found plane fixed).
+    points (a warning says so; the jackknife σ then holds the found plane fixed); membrane
+    targets within its half width are then left out (``SurfaceResult.in_band``).
     ``fourier_order``: default a quarter of the membrane's columns (≥ 4 points per shortest
     wavelength round the specimen). Half the columns (all the row can carry) made the fit nearly
     square per row: on the sheared sand 15 unresolved corners of 299 moved the volume by 0.027 %.
@@ -316,8 +320,18 @@ def fit_surface(points: dict[str, np.ndarray], layout: TargetLayout, specimen: S
         if share > band_accept and gain > len(res_k) * band_floor_mm ** 2:
             s0, gx, gy, w = found
             normal = d - gx * e1 - gy * e2
+            # a chessboard corner inside the band sits in sheared sheet: the crossing of edges
+            # that the band kinks is not the image of a material point, in the same way in
+            # every view (unseen ChArUco sheet at quarter resolution: 49 µm RMS within 1.5 mm of
+            # the plane, 3 µm beyond 5 mm). (ArUco markers the band bends are dropped by the
+            # detector; leaving out their corners here as well made the strain maps noisier.)
+            dist = (s - s0 - (R0 + t0) * (gx * np.cos(theta) + gy * np.sin(theta))) \
+                / np.sqrt(1.0 + gx * gx + gy * gy)
+            in_band = tuple(t.key for t, inside in zip(mem, np.abs(dist) < w)
+                            if inside and t.key.startswith("corner:"))
             model, result = fit_surface(
-                points_given, layout, specimen, marker_centres=marker_centres,
+                {k: v for k, v in points_given.items() if k not in set(in_band)},
+                layout, specimen, marker_centres=marker_centres,
                 use_membrane_markers=use_membrane_markers, fourier_order=fourier_order,
                 smoothing=smoothing, end_weight=end_weight, end_radius_offset_mm=end_radius_offset_mm,
                 iterations=iterations, outlier_mm=outlier_mm, s_intervals=s_intervals,
@@ -326,7 +340,11 @@ def fit_surface(points: dict[str, np.ndarray], layout: TargetLayout, specimen: S
                 jackknife_folds=jackknife_folds, sigma=sigma)
             note = (f"shear band found in the membrane points (it removes {100 * min(share, 1.0):.0f} % "
                     f"of a smooth surface's squared residuals; half width {w:.1f} mm assumed)")
-            return model, replace(result, warnings=(note,) + result.warnings)
+            if in_band:
+                note += f"; {len(in_band)} membrane targets inside it left out"
+            # the paper's faceted mesh has no band model: it takes every row's points as they are
+            return model, replace(result, warnings=(note,) + result.warnings, in_band=in_band,
+                                  faceted_volume_mm3=faceted_volume(points, layout, model))
     if model.band is not None:
         s0, gx, gy, _ = model.band
         dip = np.rad2deg(np.arctan(np.hypot(gx, gy)))
