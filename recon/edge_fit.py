@@ -16,7 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from recon.edge_kernels import bend_fits, edge_windows, fit_groups, intersect_curves
+from recon.edge_kernels import (KINKED_LINE, KINKED_QUAD, LINE, QUAD, bend_fits,  # noqa: F401
+                                 edge_windows, fit_groups, intersect_curves)
 from recon.edge_kernels import sample_segments as _sample_segments
 
 HW_MIN, HW_MAX = 1, 5        # half-width (px) of the windows across an edge
@@ -79,9 +80,9 @@ def sample_segments(a, b, hw, guards, skip_b=0.0, blur_px=1.0, max_samples=48):
                             gp, gd, per_segment(skip_b, (S,)), float(blur_px), int(max_samples))
 
 
-# Edge models along a group's chord, u = t/scale − u_split: a line, a quadratic, or two pieces
-# (line or quadratic each side) meeting at u = 0 (a fold of the sheet at an X-corner).
-LINE, QUAD, KINKED_LINE, KINKED_QUAD = 0, 1, 2, 3
+# Edge models along a group's chord, u = t/scale − u_split: LINE, QUAD, KINKED_LINE,
+# KINKED_QUAD (defined with the compiled fit, ``recon.edge_kernels``); _COLUMNS: each model's
+# terms of ``basis``
 _COLUMNS = np.array([[1, 1, 0, 0, 0], [1, 1, 1, 0, 0], [1, 1, 0, 1, 0], [1, 1, 1, 1, 1]], bool)
 
 

@@ -179,8 +179,9 @@ def _basis_row(u, out):
     out[4] = up * u
 
 
-# Edge models (as recon.edge_fit): a line, a quadratic, or two pieces meeting at u = 0
-_LINE, _QUAD, _KINKED_LINE, _KINKED_QUAD = 0, 1, 2, 3
+# Edge models along a group's chord (``recon.edge_fit``): a line, a quadratic, or two pieces
+# (line or quadratic each side) meeting at u = 0 (a fold of the sheet at an X-corner)
+LINE, QUAD, KINKED_LINE, KINKED_QUAD = 0, 1, 2, 3
 
 
 @njit(cache=True, nogil=True)
@@ -211,10 +212,10 @@ def fit_groups(p, grp, n_grp, origin, t_hat, n_hat, scale, split, kind, columns,
     ncol = np.zeros(n_grp)
     for g in range(n_grp):
         k = kind[g]
-        if k == _KINKED_QUAD and min(n_pos[g], total[g] - n_pos[g]) < 8:
-            k = _KINKED_LINE
-        if k == _QUAD and total[g] < 12:
-            k = _LINE
+        if k == KINKED_QUAD and min(n_pos[g], total[g] - n_pos[g]) < 8:
+            k = KINKED_LINE
+        if k == QUAD and total[g] < 12:
+            k = LINE
         for c in range(5):
             cols[g, c] = columns[k, c]
             if cols[g, c]:
