@@ -12,6 +12,7 @@ the service keeps one for a whole test:
 - product: ``recon.io.detect_photo_set`` (decode, detect, sub-pixel markers and X-corners)
   then ``recon.pipeline.reconstruct`` (shipped configs, the truth camera).
 Prints per run and the medians: floor, product total, its after-detection part, total / floor
+(both the ratio of the medians and the median of each run's own ratio)
 (issue 3: total ≤ 15 s, ≤ 1.5 × the floor, after detection ≤ 2 s on this 2-core machine), and
 once, the product as ``photosoil reconstruct`` runs it: with a pool of its own, started cold.
 """
@@ -91,8 +92,10 @@ def main() -> int:
                   f"(after detection {after:.2f} s), ratio {total / f:.2f}; volume error "
                   f"{100 * (v / truth['soil_volume_mm3'] - 1):+.4f} %", flush=True)
     mf, mt, ma = (statistics.median(x) for x in (floors, totals, afters))
+    mr = statistics.median(t / f for t, f in zip(totals, floors))
     print(f"median of {args.runs}: floor {mf:.2f} s, product {mt:.2f} s, after detection {ma:.2f} s, "
-          f"ratio {mt / mf:.2f}  (limits: 15 s, 1.5 ×, 2 s)")
+          f"ratio of the medians {mt / mf:.2f}, median of the runs' ratios {mr:.2f}  "
+          f"(limits: 15 s, 1.5 ×, 2 s)")
     total, after, _ = product_s(paths, layout, rig, camera)
     print(f"cold (a pool of its own, as photosoil reconstruct): product {total:.2f} s "
           f"(after detection {after:.2f} s)")
