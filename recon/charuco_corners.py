@@ -44,7 +44,7 @@ NEIGHBOURS_MIN = 5           # measured neighbours (of 8) for a prediction from 
 NEIGHBOURS_QUAD = 7          # … for a quadratic one (else a homography)
 RETRY_ROUNDS = 3             # retry rounds, each from the neighbours found so far: a chain of
                              # corners along a band needs them (test_recon_detect); on rendered
-                             # sets rounds 2–3 find 0–2 corners per image, 1.2–1.6 s of 48 images
+                             # sets rounds 2–3 find 0–2 corners per image
 
 
 @dataclass(frozen=True)
@@ -112,8 +112,9 @@ class CornerStats:
 
 
 def _marker_predictions(board: BoardGeometry, markers: dict[int, np.ndarray]):
-    """Corners next to a detected marker, with the local homography (board mm → px) of their
-    two diagonal markers (or the one seen), and whether that prediction can be trusted.
+    """Corners next to a detected marker, with the local map (board mm → px) of their two
+    diagonal markers (quadratic) or of the one seen (homography), and whether that prediction
+    can be trusted.
 
     Returns (cand (K,), LocalMaps (K), pair (K,), agree (K,))."""
     index = {int(i): k for k, i in enumerate(board.marker_ids)}
@@ -127,7 +128,7 @@ def _marker_predictions(board: BoardGeometry, markers: dict[int, np.ndarray]):
     n_have = have[board.diagonal].sum(1)
     cand = np.nonzero(n_have > 0)[0]
     if len(cand) == 0:
-        return cand, np.zeros((0, 3, 3)), np.zeros(0, bool), np.zeros(0, bool)
+        return cand, LocalMaps.identity(0), np.zeros(0, bool), np.zeros(0, bool)
     cmm = board.corners_mm[cand]
     ia, ib = board.diagonal[cand, 0], board.diagonal[cand, 1]
     # each marker alone (one homography per marker seen) and, where both are seen, the pair (a
@@ -244,8 +245,8 @@ class _Refined:
 
 
 def _refine(img, board: BoardGeometry, cand, Hm, reach, agree, rms_median=None):
-    """The crossings of the two chessboard edges at corners ``cand``, predicted by homographies
-    Hm (board mm → px), edges sampled out to ``reach`` of a square (one, or (K,) each).
+    """The crossings of the two chessboard edges at corners ``cand``, predicted by the local maps
+    Hm (``LocalMaps``, board mm → px), edges sampled out to ``reach`` of a square (one, or (K,) each).
     ``agree``: the prediction's own consistency test; ``rms_median``: the edge-roughness
     reference (default: these edges')."""
     K0 = len(cand)

@@ -294,6 +294,7 @@ def reconstruct(detections: list[ImageDetections], camera: CameraModel, layout: 
         if k in points:
             del points[k]
             corner_points.pop(k, None)
+            sig.pop(k, None)
             unresolved[k] = "inside the shear band (sheared sheet: not a material point's image)"
     # the pedestal and cap are rigid parts of known size: a refractive index or wall thickness
     # that is wrong scales the water side of the reconstruction and shows here first

@@ -327,10 +327,10 @@ def fit_surface(points: dict[str, np.ndarray], layout: TargetLayout, specimen: S
             # detector; leaving out their corners here as well made the strain maps noisier.)
             dist = (s - s0 - (R0 + t0) * (gx * np.cos(theta) + gy * np.sin(theta))) \
                 / np.sqrt(1.0 + gx * gx + gy * gy)
-            in_band = tuple(t.key for t, inside in zip(mem, np.abs(dist) < w)
-                            if inside and t.key.startswith("corner:"))
+            in_band = frozenset(t.key for t, inside in zip(mem, np.abs(dist) < w)
+                                if inside and t.key.startswith("corner:"))
             model, result = fit_surface(
-                {k: v for k, v in points_given.items() if k not in set(in_band)},
+                {k: v for k, v in points_given.items() if k not in in_band},
                 layout, specimen, marker_centres=marker_centres,
                 use_membrane_markers=use_membrane_markers, fourier_order=fourier_order,
                 smoothing=smoothing, end_weight=end_weight, end_radius_offset_mm=end_radius_offset_mm,
@@ -343,7 +343,8 @@ def fit_surface(points: dict[str, np.ndarray], layout: TargetLayout, specimen: S
             if in_band:
                 note += f"; {len(in_band)} membrane targets inside it left out"
             # the paper's faceted mesh has no band model: it takes every row's points as they are
-            return model, replace(result, warnings=(note,) + result.warnings, in_band=in_band,
+            return model, replace(result, warnings=(note,) + result.warnings,
+                                  in_band=tuple(sorted(in_band)),
                                   faceted_volume_mm3=faceted_volume(points, layout, model))
     if model.band is not None:
         s0, gx, gy, _ = model.band

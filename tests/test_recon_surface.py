@@ -445,3 +445,23 @@ def test_auto_band_finds_none_on_a_smooth_barrel_with_noise():
     _, auto = fit_surface(pts, CHARUCO, NO_MEMBRANE, shear_band="auto", jackknife_folds=0)
     assert not any("band" in w for w in auto.warnings), auto.warnings
     assert auto.soil_volume_mm3 == smooth.soil_volume_mm3
+
+
+def test_auto_band_leaves_out_the_corners_inside_it():
+    """The chessboard corners the found band contains are named and left out of the fit: they
+    lie near the true band plane, and no corner far from it is among them."""
+    import sys
+    sys.path.insert(0, str(Path(__file__).resolve().parent / "benchmarks"))
+    from scenarios import SCENARIOS, world_of
+    sc = SCENARIOS["unseen_charuco6x6"]
+    w = world_of(sc)
+    truth, _ = _world_points_and_volume(w)
+    pts = world_points(truth)
+    _, res = fit_surface(pts, sc.layout, sc.rig.specimen, shear_band="auto", jackknife_folds=0)
+    bp, bn, _ = _band_plane(w.specimen_geometry())
+    d = {k: abs((pts[k] - bp) @ bn) for k in pts if k.startswith("corner:")}
+    assert len(res.in_band) >= 5 and all(k.startswith("corner:") for k in res.in_band)
+    assert max(d[k] for k in res.in_band) < 3.5          # the assumed half width 2.5 mm + the
+    assert "inside it left out" in res.warnings[0]       # found plane's offset
+    # corners well inside the band are all caught
+    assert {k for k, v in d.items() if v < 1.0} <= set(res.in_band)
