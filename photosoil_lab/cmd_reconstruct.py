@@ -46,8 +46,15 @@ def result_json(rec, reads, camera, elapsed: dict) -> dict:
         "cell": {"A": c.A, "B": c.B, "C": c.C, "centre": c.centre, "R": c.R, "wall_mm": c.wall_mm,
                  "tilt_deg": c.tilt_deg, "report": {k: v for k, v in rec.cell_report.items()
                                                      if not isinstance(v, np.ndarray) or v.size < 200}},
-        "points": {k: {"xyz": p, "sigma": rec.sigma[k], "n_rays": rec.n_rays.get(k),
-                       "rms_px": rec.point_rms_px.get(k)} for k, p in rec.points.items()},
+        "points": {k: {"xyz": p, "sigma": rec.sigma[k], "sigma_rig": rec.sigma_rig.get(k),
+                       "per_rig_unit": {n: d[k] for n, d in rec.point_per_rig_unit.items()},
+                       "n_rays": rec.n_rays.get(k), "rms_px": rec.point_rms_px.get(k)}
+                   for k, p in rec.points.items()},
+        "points_sigma_scope": "sigma: the measurement's standard uncertainty (mm per axis) from "
+                              "the adjustment; sigma_rig: the shift at the rig file's stated "
+                              "*_sigma of wall_mm and the indices, common to every point and every "
+                              "set of one test (per_rig_unit: mm per mm of wall, per unit of "
+                              "index), so that sigma and sigma_rig combine only for a single point",
         "unresolved": rec.unresolved,
         "volume": {"soil_mm3": s.soil_volume_mm3, "sigma_mm3": rec.volume_sigma_mm3,
                    "sigma_points_mm3": rec.volume_sigma_points_mm3,

@@ -51,6 +51,9 @@ class ReconOptions:
     # the rows of targets cannot resolve a band between them on their own (unseen 10 mm ChArUco
     # sheet: −0.035 % → −0.005 %); a band is modelled only where it explains the residuals
     find_shear_band: bool = True
+    # the image noise σ0 of the refinement's covariance estimated apart for a sheet's X-corners and
+    # for marker corners (pooled otherwise)
+    sigma_per_kind: bool = True
 
 
 @dataclass
@@ -59,7 +62,13 @@ class Reconstruction:
     cell: CellQuadric
     cell_report: dict
     points: dict[str, np.ndarray]            # water targets (global mm)
-    sigma: dict[str, np.ndarray]             # their standard uncertainties (mm per axis)
+    sigma: dict[str, np.ndarray]             # their standard uncertainties (mm per axis): the
+                                             # measurement's, from the adjustment
+    # each point's shift per unit of the rig file's wall (mm) and indices: an error common to
+    # every point, left out of ``sigma`` (a wall 0.03 mm off moves the 6.5″ cell's points ≈ 1.7
+    # µm radially); sigma_rig: those shifts at the rig file's stated *_sigma, combined
+    point_per_rig_unit: dict[str, dict[str, np.ndarray]]
+    sigma_rig: dict[str, np.ndarray]
     n_rays: dict[str, int]
     point_rms_px: dict[str, float]
     unresolved: dict[str, str]               # key → reason
@@ -150,7 +159,7 @@ def _detector_volume_sigma(response, corner_points, keys, key_index, ref, model,
                      else "membrane" for k in keys])
     direction = np.where((part == "membrane")[:, None], radial, model.axis_dir)
     bias = np.array([DETECTION_BIAS_PX["marker" if k.startswith("marker:") else "corner"] for k in keys])
-    shift = detection_bias_shift(ref.cov, ref.n_obs, ref.report["sigma_px_used"], direction, bias)
+    shift = detection_bias_shift(ref.cov, ref.n_obs, ref.sigma0_px, direction, bias)
     dv = [response({k: shift[key_index[k]] for k in corner_points if part[key_index[k]] == g})
           for g in ("membrane", "pedestal", "cap")]
     return float(np.sqrt(np.sum(np.square(dv))))
@@ -219,6 +228,8 @@ def reconstruct(detections: list[ImageDetections], camera: CameraModel, layout: 
         keep = np.isfinite(X).all(1)[pid]
         X = np.where(np.isfinite(X).all(1)[:, None], X, 0.0)
         start = None
+        kinds = np.array([0 if k.startswith("corner:") else 1 for k in keys]) \
+            if options.sigma_per_kind else None
         for round_ in range(2):
             prior = None
             if options.refine_cell and cell_report.get("param_cov") is not None:
@@ -226,7 +237,8 @@ def reconstruct(detections: list[ImageDetections], camera: CameraModel, layout: 
             ref = refine_through_cell(X, img[keep], pid[keep], uv[keep],
                                       camera, poses, cell, ns, min_rays=options.min_rays,
                                       fit_cell=prior is not None, cell_prior=prior,
-                                      z_ref_mm=cell_report.get("z_ref_mm"), start=start)
+                                      z_ref_mm=cell_report.get("z_ref_mm"), start=start,
+                                      groups=kinds)
             if round_ == 1:
                 break
             # reject sightings far off their point's reprojection (partly hidden or grazing
@@ -254,7 +266,7 @@ def reconstruct(detections: list[ImageDetections], camera: CameraModel, layout: 
         wall = sens.wall
         # a point whose own sightings disagree more than the pooled σ0 says gets its own factor
         # (never below 1): few-ray points near a shear band were 7× their pooled σ
-        sigma = sigma * point_sigma_factor(rms, ref.n_obs, ref.report["sigma_px_used"])[:, None]
+        sigma = sigma * point_sigma_factor(rms, ref.n_obs, ref.sigma0_px)[:, None]
         timings["refine"] = time.perf_counter() - t
         say(f"refined through the cell; {n_rejected} sightings rejected as outliers")
     unresolved: dict[str, str] = {}
@@ -278,6 +290,13 @@ def reconstruct(detections: list[ImageDetections], camera: CameraModel, layout: 
     corner_points = dict(points)
     points.update(centres)
     sig.update(centre_sig)
+    per_rig_point: dict[str, dict[str, np.ndarray]] = {}
+    if options.refine:
+        for name, dX in sens.point_shift.items():
+            d = {k: dX[key_index[k]] for k in corner_points}
+            for base in centres:
+                d[base] = np.mean([d[f"{base}:{c}"] for c in range(4)], axis=0)
+            per_rig_point[name] = d
     if np.isfinite(sigma_check.factor):
         say(f"marker σ check on the rigid rings: scatter {1000 * sigma_check.observed_mm:.1f} µm "
             f"vs {1000 * sigma_check.predicted_mm:.1f} µm predicted (factor {sigma_check.factor:.2f}"
@@ -339,9 +358,13 @@ def reconstruct(detections: list[ImageDetections], camera: CameraModel, layout: 
     say(f"soil volume {surf.soil_volume_mm3:.1f} ± {vol_sigma:.1f} mm³ (points {vol_sigma_points:.1f}, "
         f"surface sampling {vol_sigma_model:.1f}, rig file {vol_sigma_rig:.1f}, detector bias "
         f"{vol_sigma_det:.1f})")
+    u = rig.cell.parameter_sigma()
+    sigma_rig = {k: np.sqrt(sum((d[k] * u[name]) ** 2 for name, d in per_rig_point.items()))
+                 for k in points} if per_rig_point else {}
     return Reconstruction(
         bundle=bundle, cell=cell, cell_report=cell_report, points=points,
-        sigma=sig,
+        sigma=sig, point_per_rig_unit={n: {k: d[k] for k in points} for n, d in per_rig_point.items()},
+        sigma_rig=sigma_rig,
         n_rays={k: int(n_rays[key_index[k]]) for k in keys},
         point_rms_px={k: float(rms[key_index[k]]) for k in points if k in key_index},
         unresolved=unresolved, surface_model=model, surface=surf, volume_sigma_mm3=vol_sigma,

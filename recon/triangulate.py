@@ -138,6 +138,9 @@ class RefinedPoints(NamedTuple):
     # the sightings at the points before unresolved ones are set to NaN (``start`` of a further
     # refinement from them, or ``rig_sensitivities``' base)
     linearisation: Linearisation | None = None
+    # (P,) the image noise σ0 (px) each point's ``cov`` was scaled by: its group's (``groups``)
+    # or the pooled one
+    sigma0_px: np.ndarray | None = None
 
 
 def refine_through_cell(points0: np.ndarray, image_index: np.ndarray, point_index: np.ndarray,
@@ -147,14 +150,20 @@ def refine_through_cell(points0: np.ndarray, image_index: np.ndarray, point_inde
                         huber_px: float | None = None, fit_cell: bool = False,
                         cell_prior: tuple[np.ndarray, np.ndarray] | None = None,
                         z_ref_mm: float | None = None,
-                        start: Linearisation | None = None) -> RefinedPoints:
+                        start: Linearisation | None = None,
+                        groups: np.ndarray | None = None) -> RefinedPoints:
     """Gauss–Newton on the reprojection error through both walls, all points at once (3×3
     systems per point; with ``fit_cell`` also the cell's 7 parameters, Schur-eliminating the
     points). The forward model is ``project_through_cell`` (exact refraction); its Jacobian with
     respect to each point comes from the implicit-function theorem, the cell's by finite
     differences.
 
-    ``sigma_px``: the image noise; None estimates it from the residuals (one value for all).
+    ``sigma_px``: the image noise; None estimates it from the residuals (one value for all, or
+    one per group of points if ``groups`` (P,) int labels them, e.g. by target kind: a sheet's
+    X-corners and marker corners are located to different precision, and a pooled σ0 gives the
+    more precise kind the other's σ). Groups change only the covariance (each point's sightings
+    carry one weight: its estimate is the same), except with ``fit_cell``, where the cell's
+    covariance takes each sighting at its group's σ0.
     ``huber_px``: robust Huber weighting of sightings beyond this many pixels.
     ``cell_prior``: (params (7,), covariance (7, 7)) in the gauge of ``z_ref_mm`` (default the
     cell's centre height), e.g. from ``fit_cell_quadric``'s report; recommended with
@@ -256,21 +265,34 @@ def refine_through_cell(points0: np.ndarray, image_index: np.ndarray, point_inde
     dof = 2 * int(use[ok[pidx]].sum()) - n_unknown
     s_post = float(np.sqrt(e2[use & ok[pidx]].sum() / dof)) if dof > 0 else np.nan
     s = s_post if sigma_px is None else float(sigma_px)
+    s_point = np.full(P, s)
+    by_group = {}
+    if groups is not None and sigma_px is None:
+        g = np.asarray(groups, int)
+        for label in np.unique(g[ok]):
+            here = ok & (g == label)
+            dof_g = 2 * int(use[here[pidx]].sum()) - 3 * int(here.sum())
+            if dof_g >= 10:      # too few degrees of freedom: the pooled value stays
+                s_point[here] = np.sqrt(e2[use & here[pidx]].sum() / dof_g)
+                by_group[int(label)] = float(s_point[here][0])
     Hinv = np.linalg.inv(np.where(ok[:, None, None], Hpp, _I3))
-    cov = s * s * Hinv
+    cov = (s_point * s_point)[:, None, None] * Hinv
     if fit_cell:
+        # each sighting at its point's σ0: weighted normal equations (W = 1/σ0²)
+        wt = 1.0 / (s_point * s_point)
         Jc = _cell_jacobian(X[pidx], camera, Rs, Cs, cur_cell, ns, dirs, z_ref, h_cell, r, uv)
         Jc = np.where(use[:, None, None], Jc, 0.0)
         Hpc = np.zeros((P, 3, 7))
         np.add.at(Hpc, pidx, np.einsum("mki,mkj->mij", J0, Jc))
-        Hpc = np.where(ok[:, None, None], Hpc, 0.0)
-        Hcc = np.einsum("mki,mkj->ij", Jc, Jc)
+        Hpc = np.where(ok[:, None, None], Hpc, 0.0) * wt[:, None, None]
+        Hcc = np.einsum("mki,mkj,m->ij", Jc, Jc, np.where(use, wt[pidx], 0.0))
         if cell_prior is not None:
-            Hcc = Hcc + np.linalg.inv(np.asarray(cell_prior[1], float)) / (s * s)
-        HinvHpc = Hinv @ Hpc
+            Hcc = Hcc + np.linalg.inv(np.asarray(cell_prior[1], float))
+        HinvW = cov                       # (Hpp / σ0²)⁻¹
+        HinvHpc = HinvW @ Hpc
         Sinv = np.linalg.inv(Hcc - np.einsum("pki,pkj->ij", Hpc, HinvHpc))
-        cov = cov + s * s * HinvHpc @ Sinv @ np.swapaxes(HinvHpc, 1, 2)
-        cell_cov = s * s * Sinv
+        cov = cov + HinvHpc @ Sinv @ np.swapaxes(HinvHpc, 1, 2)
+        cell_cov = Sinv
     X[~ok] = np.nan
     cov[~ok] = np.nan
     n_given = np.bincount(pidx, weights=obs_ok.astype(float), minlength=P).astype(int)
@@ -279,7 +301,8 @@ def refine_through_cell(points0: np.ndarray, image_index: np.ndarray, point_inde
                      f"need {min_rays}")
     res = np.where(use[:, None], r, np.nan)
     report = {"iterations": n_iter, "converged": converged, "sigma_px_posterior": s_post,
-              "sigma_px_used": s, "n_sightings_used": int(use.sum()),
+              "sigma_px_used": s, "sigma_px_by_group": by_group,
+              "n_sightings_used": int(use.sum()),
               "n_sightings_unusable": int((~use).sum()), "n_resolved": int(ok.sum()),
               "rms_px": float(np.sqrt(np.nanmean((res * res).sum(1)))),
               "fit_cell": fit_cell}
@@ -288,7 +311,7 @@ def refine_through_cell(points0: np.ndarray, image_index: np.ndarray, point_inde
         report["cell_sigma"] = np.sqrt(np.diag(cell_cov)).tolist()
         report["z_ref_mm"] = z_ref
     sigma = np.sqrt(np.diagonal(cov, axis1=1, axis2=2))
-    return RefinedPoints(X, sigma, cov, rms, n_obs, res, cur_cell, reason, report, lin)
+    return RefinedPoints(X, sigma, cov, rms, n_obs, res, cur_cell, reason, report, lin, s_point)
 
 
 def _param_scales(cell: CellQuadric) -> np.ndarray:

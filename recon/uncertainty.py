@@ -80,10 +80,11 @@ def pooled(checks: list[ScaleCheck]) -> ScaleCheck:
     return ScaleCheck(obs / pred, n, obs, pred)
 
 
-def point_sigma_factor(rms_px: np.ndarray, n_obs: np.ndarray, sigma0_px: float) -> np.ndarray:
+def point_sigma_factor(rms_px: np.ndarray, n_obs: np.ndarray,
+                       sigma0_px: float | np.ndarray) -> np.ndarray:
     """max(1, s_i / σ0) per point, s_i² = n_i·rms_i² / (2n_i − 3) its own residual variance per
     image coordinate (``rms_px``: RMS of the 2D residual norms of its ``n_obs`` sightings) and
-    σ0 the pooled one. NaN rows (unresolved) give 1.
+    σ0 the pooled one (or its kind's: one per point). NaN rows (unresolved) give 1.
 
     The pooled σ0 fits the well-seen majority; a target seen a few times only, where detection
     is biased (a kinked pattern in a shear band, a grazing view), can disagree with itself more
@@ -105,17 +106,18 @@ def point_sigma_factor(rms_px: np.ndarray, n_obs: np.ndarray, sigma0_px: float) 
 DETECTION_BIAS_PX = {"marker": 0.008, "corner": 0.001}
 
 
-def detection_bias_shift(cov: np.ndarray, n_obs: np.ndarray, sigma_px: float,
+def detection_bias_shift(cov: np.ndarray, n_obs: np.ndarray, sigma_px: float | np.ndarray,
                          direction: np.ndarray, bias_px: float | np.ndarray) -> np.ndarray:
     """The 3D shift (P, 3) mm of each point along ``direction`` (P, 3 unit) from an image bias of
     ``bias_px`` in every one of its ``n_obs`` sightings, at its worst (aligned with the image
     direction that moves the point along ``direction``): by Cauchy–Schwarz on the least-squares
     solution, |dᵀ(JᵀJ)⁻¹Jᵀv| ≤ √(dᵀ(JᵀJ)⁻¹d)·‖v‖ with ‖v‖ = bias·√n; (JᵀJ)⁻¹ = cov / σ0².
-    ``cov`` (P, 3, 3) the refinement's point covariance at image noise ``sigma_px``.
+    ``cov`` (P, 3, 3) the refinement's point covariance at image noise ``sigma_px`` (one value,
+    or one per point).
 
     A bias shared by every target of a kind moves them all the same way: the volume error it
     makes does not average down with the number of targets, unlike the points' own σ."""
     d = np.asarray(direction, float)
-    unit = np.sqrt(np.einsum("pi,pij,pj->p", d, np.asarray(cov, float), d)) / float(sigma_px)
+    unit = np.sqrt(np.einsum("pi,pij,pj->p", d, np.asarray(cov, float), d)) / np.asarray(sigma_px, float)
     amp = np.asarray(bias_px, float) * np.sqrt(np.asarray(n_obs, float)) * unit
     return np.where(np.isfinite(amp), amp, 0.0)[:, None] * d

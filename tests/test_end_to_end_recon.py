@@ -165,6 +165,19 @@ def test_the_volume_moves_with_the_rig_file_as_its_reported_sensitivity_says(bar
           f"(rig σ {base.volume_sigma_rig_mm3:.1f} mm³ of {base.volume_sigma_mm3:.1f})")
     assert abs(dv) > 3 * base.volume_sigma_points_mm3          # the change is not noise …
     assert predicted == pytest.approx(dv, rel=0.15)            # … and dV/dp foresaw it
+    # every point moved as its own dX/dp said (the bench takes the rig file's part out of each
+    # point's error with it); and sigma_rig is that shift at the rig file's stated σ
+    keys = [k for k in base.points if k in moved.points]
+    shift = np.array([moved.points[k] - base.points[k] for k in keys])
+    pred = np.array([base.point_per_rig_unit[key][k] * step for k in keys])
+    miss = np.linalg.norm(shift - pred, axis=1)
+    print(f"    points moved {1000 * np.median(np.linalg.norm(shift, axis=1)):.2f} µm (median), "
+          f"missed by their dX/dp {1000 * np.median(miss):.3f} µm (median), "
+          f"{1000 * np.percentile(miss, 95):.3f} µm (95 %)")
+    assert np.median(miss) < 0.1 * np.median(np.linalg.norm(shift, axis=1))
+    u = rig.cell.parameter_sigma()
+    k0 = keys[0]
+    assert np.all(base.sigma_rig[k0] >= np.abs(base.point_per_rig_unit[key][k0]) * u[key] - 1e-15)
 
 
 @pytest.fixture(scope="module")

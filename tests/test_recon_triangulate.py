@@ -460,3 +460,68 @@ def test_point_shifts_per_rig_parameter_match_refitting_with_the_parameter_chang
     print(f"\n{name} + {h}: points move {1000 * size:.2f} µm RMS, linearised off by {1000 * miss:.3f} µm")
     assert size > 1e-3                        # the parameter matters at this step …
     assert miss < 0.03 * size                 # … and the linearisation gets its effect
+
+
+def test_each_kind_of_target_gets_the_image_noise_of_its_own_sightings():
+    """Two kinds of target seen through the cell with image noise 0.02 px (a sheet's X-corners)
+    and 0.12 px (marker corners): one σ0 pooled over both gives the precise kind ~4× its σ; a σ0
+    per group gives each kind its own noise and each point the scatter it has (over repeats), and
+    leaves the points where they were (one weight per point: the estimate does not change)."""
+    cell, cam, poses, P, I, J, uv0 = _scene(n_points=300)
+    kind = (np.arange(len(P)) % 3 == 0).astype(int)          # 1: marker corners (a third)
+    noise = np.where(kind == 1, 0.12, 0.02)
+    rng = np.random.default_rng(11)
+    O, D = _rays(cam, poses, I, uv0)
+    q, w, _ = trace_into_water(O, D, cell, *NS)
+    X0 = ray_distance_triangulate(q, w, J, len(P)).points
+    errs, sig_g, sig_p = [], [], []
+    for rep in range(4):
+        uv = uv0 + rng.normal(0, 1, uv0.shape) * noise[J][:, None]
+        pooled = refine_through_cell(X0, I, J, uv, cam, poses, cell, NS)
+        grouped = refine_through_cell(X0, I, J, uv, cam, poses, cell, NS, groups=kind)
+        np.testing.assert_allclose(grouped.points, pooled.points, atol=1e-12)
+        by = grouped.report["sigma_px_by_group"]
+        assert by[0] == pytest.approx(0.02, rel=0.1) and by[1] == pytest.approx(0.12, rel=0.1)
+        assert np.all(grouped.sigma0_px == np.where(kind == 1, by[1], by[0]))
+        errs.append(grouped.points - P)
+        sig_g.append(grouped.sigma)
+        sig_p.append(pooled.sigma)
+    e, sg, sp = (np.concatenate(x) for x in (errs, sig_g, sig_p))
+    k = np.tile(kind, 4)
+    for label in (0, 1):
+        m = k == label
+        z_g = float(np.sqrt(np.mean((e[m] / sg[m]) ** 2)))
+        z_p = float(np.sqrt(np.mean((e[m] / sp[m]) ** 2)))
+        print(f"\nkind {label}: RMS(error/σ) {z_g:.2f} with its own σ0, {z_p:.2f} pooled")
+        assert 0.85 < z_g < 1.15
+    assert float(np.sqrt(np.mean((e[k == 0] / sp[k == 0]) ** 2))) < 0.4   # pooled: overstated
+
+
+def test_grouped_covariance_with_the_cell_reduces_to_the_pooled_one_at_equal_noise():
+    """With the cell fitted jointly, the grouped covariance weights each sighting by its group's
+    σ0: at equal noise in both groups it must be the pooled covariance (to the groups' σ0
+    estimates' ratio), and a group made noisier must widen its own points' σ, not the others'."""
+    cell, cam, poses, P, I, J, uv0 = _scene(n_points=200)
+    kind = (np.arange(len(P)) % 2).astype(int)
+    rng = np.random.default_rng(5)
+    O, D = _rays(cam, poses, I, uv0)
+    q, w, _ = trace_into_water(O, D, cell, *NS)
+    X0 = ray_distance_triangulate(q, w, J, len(P)).points
+    uv = uv0 + rng.normal(0, 0.05, uv0.shape)
+    pooled = refine_through_cell(X0, I, J, uv, cam, poses, cell, NS, fit_cell=True)
+    grouped = refine_through_cell(X0, I, J, uv, cam, poses, cell, NS, fit_cell=True, groups=kind)
+    by = grouped.report["sigma_px_by_group"]
+    for label in (0, 1):
+        m = kind == label
+        ratio = grouped.sigma[m] / pooled.sigma[m]
+        s_ratio = by[label] / pooled.report["sigma_px_used"]
+        np.testing.assert_allclose(ratio, s_ratio, rtol=0.05)
+    np.testing.assert_allclose(grouped.report["cell_sigma"], pooled.report["cell_sigma"], rtol=0.1)
+    noisy = uv + rng.normal(0, 0.15, uv0.shape) * (kind[J] == 1)[:, None]
+    g2 = refine_through_cell(X0, I, J, noisy, cam, poses, cell, NS, fit_cell=True, groups=kind)
+    s0 = np.median(np.linalg.norm(g2.sigma[kind == 0], axis=1))
+    s1 = np.median(np.linalg.norm(g2.sigma[kind == 1], axis=1))
+    print(f"\nnoise 0.05 / 0.16 px: median σ {1e3 * s0:.2f} / {1e3 * s1:.2f} µm; σ0 by group "
+          f"{g2.report['sigma_px_by_group']}")
+    assert g2.report["sigma_px_by_group"][1] > 2.5 * g2.report["sigma_px_by_group"][0]
+    assert s1 > 2.5 * s0

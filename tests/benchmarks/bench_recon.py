@@ -80,6 +80,15 @@ def evaluate(set_dir: Path, options=None, layout=None, rig=None, camera=None) ->
     V = truth["soil_volume_mm3"]
     errs: dict[str, list] = {}
     z: dict[str, list] = {}
+    z_raw: dict[str, list] = {}
+    # the rig file's errors against the world (wall, indices): their part of each point's error
+    # is common to all points and stated apart (rec.sigma_rig); the σ check takes it out, using
+    # the reconstruction's own sensitivities (checked against re-rendered walls and water:
+    # scenarios steel_*, water_index_charuco)
+    tc = truth["cell"]
+    # (the points were reconstructed at the rig file's p: X(p_rig) − X(p_true) ≈ dX/dp (p_rig − p_true))
+    rig_error = {"wall_mm": rig.cell.wall_mm - (np.sqrt(tc["outer"]["C"]) - np.sqrt(tc["inner"]["C"])),
+                 **{n: getattr(rig.cell, n) - tc[n] for n in ("n_air", "n_acrylic", "n_water")}}
     for k, p in rec.points.items():
         base = k.rsplit(":", 1)[0] if k.count(":") == 2 else k
         t = truth["targets"].get(base)
@@ -90,7 +99,9 @@ def evaluate(set_dir: Path, options=None, layout=None, rig=None, camera=None) ->
         errs.setdefault(t["group"], []).append(float(np.linalg.norm(e)))
         s = rec.sigma.get(k)
         if s is not None and np.isfinite(s).all() and (s > 0).all():
-            z.setdefault(t["group"], []).extend((e / s).tolist())
+            e_rig = sum(rig_error[n] * d[k] for n, d in rec.point_per_rig_unit.items() if k in d)
+            z.setdefault(t["group"], []).extend(((e - e_rig) / s).tolist())
+            z_raw.setdefault(t["group"], []).extend((e / s).tolist())
     dropped = {i: r.error for i, r in enumerate(reads) if r.detections is None}
     dropped.update({good[i].index: why for i, why in rec.bundle.dropped.items()})
     out = {"set": set_dir.name, "style": style, "images": len(reads),
@@ -113,6 +124,10 @@ def evaluate(set_dir: Path, options=None, layout=None, rig=None, camera=None) ->
         out[f"{g}_n"] = len(e)
         out[f"{g}_rms_mm"] = float(np.sqrt(np.mean(e ** 2)))
         out[f"{g}_err_over_sigma"] = float(np.sqrt(np.mean(np.square(z.get(g, [np.nan])))))
+        out[f"{g}_err_over_sigma_raw"] = float(np.sqrt(np.mean(np.square(z_raw.get(g, [np.nan])))))
+    out["rig_error"] = rig_error
+    # the part of the volume error the rig file's errors explain (its reported dV/dp)
+    out["volume_err_rig_part_pct"] = 100 * sum(rig_error[n] * v for n, v in rec.volume_per_rig_unit.items()) / V
     return out
 
 
@@ -136,10 +151,13 @@ def main() -> int:
               f"(reported σ {r['volume_sigma_pct']:.4f} %; faceted {r['faceted_err_pct']:+.3f} %)")
         print("    σ parts %: " + ", ".join(f"{k} {v:.4f}" for k, v in r["volume_sigma_parts_pct"].items())
               + "; volume % per unit: " + ", ".join(f"{k} {v:+.2f}" for k, v in r["volume_per_rig_unit_pct"].items()))
+        print(f"    the rig file's errors explain {r['volume_err_rig_part_pct']:+.4f} % of the volume ("
+              + ", ".join(f"{k} {v:+.2g}" for k, v in r["rig_error"].items()) + ")")
         for g in ("membrane", "pedestal", "cap"):
             if f"{g}_n" in r:
                 print(f"    {g:9} n={r[f'{g}_n']:4}  RMS {1000 * r[f'{g}_rms_mm']:.1f} µm  "
-                      f"RMS(error/σ) {r[f'{g}_err_over_sigma']:.2f}")
+                      f"RMS(error/σ) {r[f'{g}_err_over_sigma']:.2f} (less the rig file's part; "
+                      f"with it {r[f'{g}_err_over_sigma_raw']:.2f})")
         print(f"    time: decode+detect {r['t_detect_s']:.1f} s, after detection {r['t_after_s']:.2f} s")
     return 0
 

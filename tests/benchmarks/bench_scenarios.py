@@ -25,8 +25,11 @@ exactly these three files, read by the product's own readers, as by hand:
 
 ``bench_recon.evaluate`` reconstructs it from those files and compares with the truth, and one
 table is printed: images used, soil-volume error and reported σ (% of the true volume),
-membrane-target 3D RMS error and RMS(error/σ) per coordinate, pedestal and cap marker-corner RMS,
-the fitted cell's outer radius at the true cell's mid-height minus the true one (not judged),
+the part of that error the rig file's own errors explain (``rig %``: its wall and indices against
+the world's, through the reconstruction's reported dV/dp; not judged), membrane-target 3D RMS error
+and RMS(error/σ) per coordinate (``e/σ``: the error less its rig-file part, which is common to
+every point and stated apart as ``sigma_rig``; ``raw`` with it), pedestal and cap marker-corner
+RMS, the fitted cell's outer radius at the true cell's mid-height minus the true one (not judged),
 and pass/fail against issue 3's limits (ChArUco membrane: RMS ≤ 10 µm and volume within 0.02 %;
 ArUco: RMS ≤ 30 µm and 0.05 %; uncertainties consistent within 2×, i.e. membrane RMS(error/σ)
 in [0.5, 2] and |volume error| ≤ 2 σ). Results are also kept in ``DIR/results.json``.
@@ -102,7 +105,8 @@ def _um(r: dict, key: str) -> str:
 
 def print_table(rows: list[tuple[Scenario, float, dict | None, str | None]]) -> None:
     head = (f"{'scenario':19} {'style':7} {'scale':>5} {'images':>6} {'vol err %':>9} {'σ %':>7} "
-            f"{'err/σ':>6} {'memb µm':>7} {'n':>4} {'e/σ':>5} {'ped µm':>7} {'cap µm':>7} {'cell µm':>7}  result")
+            f"{'err/σ':>6} {'rig %':>7} {'memb µm':>7} {'n':>4} {'e/σ':>5} {'raw':>5} {'ped µm':>7} "
+            f"{'cap µm':>7} {'cell µm':>7}  result")
     print(head)
     print("-" * len(head))
     for sc, scale, r, err in rows:
@@ -113,8 +117,10 @@ def print_table(rows: list[tuple[Scenario, float, dict | None, str | None]]) -> 
         vs = r["volume_sigma_pct"]
         zv = r["volume_err_pct"] / vs if vs > 0 else float("nan")
         print(f"{sc.name:19} {r['style']:7} {scale:5.2f} {r['images_used']:>3}/{r['images']:<2} "
-              f"{r['volume_err_pct']:+9.4f} {vs:7.4f} {zv:+6.1f} {_um(r, 'membrane_rms_mm')} "
+              f"{r['volume_err_pct']:+9.4f} {vs:7.4f} {zv:+6.1f} "
+              f"{r.get('volume_err_rig_part_pct', float('nan')):+7.4f} {_um(r, 'membrane_rms_mm')} "
               f"{r.get('membrane_n', 0):4d} {r.get('membrane_err_over_sigma', float('nan')):5.2f} "
+              f"{r.get('membrane_err_over_sigma_raw', float('nan')):5.2f} "
               f"{_um(r, 'pedestal_rms_mm')} {_um(r, 'cap_rms_mm')} {_um(r, 'cell_radius_err_mm')}  "
               + ("pass" if ok else "FAIL: " + "; ".join(why)))
     done = [r for _, _, r, _ in rows if r is not None and r["volume_sigma_pct"] > 0]
