@@ -102,13 +102,15 @@ class LocalMaps:
     @staticmethod
     def fit(src, dst, w=None, quad=None) -> "LocalMaps":
         """Maps through points src (K, P, 2) mm → dst (K, P, 2) px (w (K, P) 0/1 leaves points
-        out): a homography for every row and, where ``quad`` (K,) (default: none), the
-        least-squares quadratic (≥ 7 points, so that some redundancy is left)."""
+        out): where ``quad`` (K,) (default: none), the least-squares quadratic (≥ 7 points, so
+        that some redundancy is left), elsewhere a homography."""
         src, dst = np.asarray(src, float), np.asarray(dst, float)
         K, P, _ = src.shape
         w = np.ones((K, P)) if w is None else np.asarray(w, float)
-        H = homographies(src, dst, w)
         quad = np.zeros(K, bool) if quad is None else np.asarray(quad, bool) & (w.sum(1) >= 7)
+        H = np.tile(np.eye(3), (K, 1, 1))           # a quadratic row's homography is not used
+        if not quad.all():
+            H[~quad] = homographies(src[~quad], dst[~quad], w[~quad])
         Q = np.zeros((K, 6, 2))
         centre = (src * w[..., None]).sum(1) / np.maximum(w.sum(1), 1.0)[:, None]
         scale = np.ones(K)
