@@ -10,14 +10,17 @@ the tube's height range), the same forward-difference 2×2 Jacobian (step 1e-7) 
 direction has moved 1e-5 rad (chord Newton), the same backtracking (up to 6 halvings of a step that does not reduce |g|) and the
 same acceptance (converged, transmitted, point ahead of the water ray). Local cell frame, mm.
 
-``cache=True``: compiled once per machine into __pycache__.
+``cache=True``: compiled once per machine into __pycache__. ``newton_rays`` spreads runs of
+sightings over numba's threads (``parallel=True``): after detection the process pool's cores are
+idle, and the refinement and the rig sensitivities trace every sighting 11 times (0.165 →
+0.11 s on the 48-image full-resolution set, 2 cores; results bit-identical).
 """
 from __future__ import annotations
 
 import math
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 _NAN = math.nan
 
@@ -111,12 +114,64 @@ def _jacobian(k, u, v, g1, g2, P, Cc, d0, e1, e2, walls, h, tmp):
 
 
 @njit(cache=True, error_model="numpy")
+def _newton_one(k, P, Cc, d0, e1, e2, inside, walls, tol, max_iterations, h, reuse,
+                with_jacobian, accept, uv, g, outer, inner, water, valid, Jm, cur, new, tmp):
+    """Sighting k of ``newton_rays``, into its column of the outputs (``cur``, ``new``,
+    ``tmp``: scratch of 12)."""
+    u, v = 0.0, 0.0
+    _miss(k, u, v, P, Cc, d0, e1, e2, walls, cur)
+    active = inside[k] and cur[11] > 0
+    uJ, vJ = math.inf, math.inf
+    a = b = c = d = 0.0
+    for _ in range(max_iterations):
+        if not (active and max(abs(cur[0]), abs(cur[1])) > tol):
+            break
+        if max(abs(u - uJ), abs(v - vJ)) > reuse:
+            a, b, c, d = _jacobian(k, u, v, cur[0], cur[1], P, Cc, d0, e1, e2, walls, h, tmp)
+            uJ, vJ = u, v
+        det = a * d - b * c
+        su = -(d * cur[0] - b * cur[1]) / det
+        sv = -(-c * cur[0] + a * cur[1]) / det
+        if not (math.isfinite(su) and math.isfinite(sv)):
+            active = False
+            break
+        g_old = math.hypot(cur[0], cur[1])
+        lam = 1.0
+        _miss(k, u + su, v + sv, P, Cc, d0, e1, e2, walls, new)
+        for _ in range(6):      # backtrack where the step does not reduce the miss
+            if math.hypot(new[0], new[1]) <= g_old:
+                break
+            lam *= 0.5
+            _miss(k, u + lam * su, v + lam * sv, P, Cc, d0, e1, e2, walls, new)
+        u, v = u + lam * su, v + lam * sv
+        cur[:] = new
+        if not cur[11] > 0:
+            active = False
+    uv[0, k], uv[1, k] = u, v
+    g[0, k], g[1, k] = cur[0], cur[1]
+    for j in range(3):
+        outer[j, k], inner[j, k], water[j, k] = cur[2 + j], cur[5 + j], cur[8 + j]
+    ahead = ((P[0, k] - cur[5]) * cur[8] + (P[1, k] - cur[6]) * cur[9]
+             + (P[2, k] - cur[7]) * cur[10]) > 0
+    valid[k] = active and cur[11] > 0 and ahead and math.hypot(cur[0], cur[1]) < accept
+    if with_jacobian and valid[k]:
+        if max(abs(u - uJ), abs(v - vJ)) > 0.1 * reuse:
+            a, b, c, d = _jacobian(k, u, v, cur[0], cur[1], P, Cc, d0, e1, e2, walls, h, tmp)
+        Jm[0, k], Jm[1, k], Jm[2, k], Jm[3, k] = a, b, c, d
+
+
+CHUNKS = 16     # sightings are split into this many runs, spread over numba's threads
+
+
+@njit(cache=True, error_model="numpy", parallel=True)
 def newton_rays(P, Cc, d0, e1, e2, inside, walls, tol, max_iterations, h, reuse, with_jacobian):
     """Per sighting (columns of the (3, N) arrays): the tangent coordinates (2, N), the final
     miss (2, N), the outer and inner wall points and the water direction of the final trace
     (3, N each), valid (N,) and the miss's Jacobian at the solution (4, N: J11, J12, J21, J22;
     zero unless ``with_jacobian``). The Jacobian is kept (chord Newton) until the direction has
-    moved more than ``reuse`` rad from where it was taken (0.1 ``reuse`` for the one returned)."""
+    moved more than ``reuse`` rad from where it was taken (0.1 ``reuse`` for the one returned).
+    Sightings are independent: runs of them go to numba's threads (the main process's cores
+    are idle after detection); each sighting's arithmetic is the same on any thread."""
     N = P.shape[1]
     uv = np.zeros((2, N))
     g = np.empty((2, N))
@@ -125,49 +180,13 @@ def newton_rays(P, Cc, d0, e1, e2, inside, walls, tol, max_iterations, h, reuse,
     water = np.empty((3, N))
     valid = np.zeros(N, np.bool_)
     Jm = np.zeros((4, N))
-    cur = np.empty(12)
-    new = np.empty(12)
-    tmp = np.empty(12)
     accept = max(1e3 * tol, 1e-6)
-    for k in range(N):
-        u, v = 0.0, 0.0
-        _miss(k, u, v, P, Cc, d0, e1, e2, walls, cur)
-        active = inside[k] and cur[11] > 0
-        uJ, vJ = math.inf, math.inf
-        a = b = c = d = 0.0
-        for _ in range(max_iterations):
-            if not (active and max(abs(cur[0]), abs(cur[1])) > tol):
-                break
-            if max(abs(u - uJ), abs(v - vJ)) > reuse:
-                a, b, c, d = _jacobian(k, u, v, cur[0], cur[1], P, Cc, d0, e1, e2, walls, h, tmp)
-                uJ, vJ = u, v
-            det = a * d - b * c
-            su = -(d * cur[0] - b * cur[1]) / det
-            sv = -(-c * cur[0] + a * cur[1]) / det
-            if not (math.isfinite(su) and math.isfinite(sv)):
-                active = False
-                break
-            g_old = math.hypot(cur[0], cur[1])
-            lam = 1.0
-            _miss(k, u + su, v + sv, P, Cc, d0, e1, e2, walls, new)
-            for _ in range(6):      # backtrack where the step does not reduce the miss
-                if math.hypot(new[0], new[1]) <= g_old:
-                    break
-                lam *= 0.5
-                _miss(k, u + lam * su, v + lam * sv, P, Cc, d0, e1, e2, walls, new)
-            u, v = u + lam * su, v + lam * sv
-            cur[:] = new
-            if not cur[11] > 0:
-                active = False
-        uv[0, k], uv[1, k] = u, v
-        g[0, k], g[1, k] = cur[0], cur[1]
-        for j in range(3):
-            outer[j, k], inner[j, k], water[j, k] = cur[2 + j], cur[5 + j], cur[8 + j]
-        ahead = ((P[0, k] - cur[5]) * cur[8] + (P[1, k] - cur[6]) * cur[9]
-                 + (P[2, k] - cur[7]) * cur[10]) > 0
-        valid[k] = active and cur[11] > 0 and ahead and math.hypot(cur[0], cur[1]) < accept
-        if with_jacobian and valid[k]:
-            if max(abs(u - uJ), abs(v - vJ)) > 0.1 * reuse:
-                a, b, c, d = _jacobian(k, u, v, cur[0], cur[1], P, Cc, d0, e1, e2, walls, h, tmp)
-            Jm[0, k], Jm[1, k], Jm[2, k], Jm[3, k] = a, b, c, d
+    n_runs = min(CHUNKS, N)
+    for c in prange(n_runs):
+        cur = np.empty(12)
+        new = np.empty(12)
+        tmp = np.empty(12)
+        for k in range(c * N // n_runs, (c + 1) * N // n_runs):
+            _newton_one(k, P, Cc, d0, e1, e2, inside, walls, tol, max_iterations, h, reuse,
+                        with_jacobian, accept, uv, g, outer, inner, water, valid, Jm, cur, new, tmp)
     return uv, g, outer, inner, water, valid, Jm
