@@ -17,6 +17,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.linalg import cho_solve, cholesky, solve_triangular
 
+from recon.bundle_kernels import normal_blocks, project_observations, reduced_camera_system
 from recon.camera import CameraModel
 
 LOSSES = ("linear", "soft_l1", "huber", "cauchy")
@@ -107,43 +108,32 @@ class BundleProblem:
         self.pt_order, self.pt_starts = segments(self.fp, n_free)
         self.Xo = np.empty((len(pt), 3))
         self.Xo[~self.free] = known[-pt[~self.free] - 1]
+        self.free_obs = np.flatnonzero(self.free)
+        self.free_pos = np.full(len(pt), -1, np.int64)
+        self.free_pos[self.free_obs] = np.arange(len(self.free_obs))
+        c = camera
+        self.cam = np.array([c.fx, c.fy, c.cx, c.cy, c.k1, c.k2, c.k3, c.p1, c.p2], float)
+        self.img = np.ascontiguousarray(img, np.int64)
+        self.uv = np.ascontiguousarray(uv, float)
+        self.fi, self.fp = self.img[self.free], np.ascontiguousarray(self.fp, np.int64)
 
     def residuals(self, R, t, X, jacobian=False):
+        """Residuals (N, 2) px and, with ``jacobian``, d/d(pose) (N, 2, 6) and d/d(free point)
+        (Nf, 2, 3) (``bundle_kernels.project_observations``)."""
         self.Xo[self.free] = X[self.fp]
-        Ri = R[self.img]
-        a = np.einsum("nij,nj->ni", Ri, self.Xo)
-        uv, A = project(self.camera, a + t[self.img], jacobian)
-        r = uv - self.uv
-        if not jacobian:
-            return r, None, None
-        Jp = np.empty((len(r), 2, 6))
-        # d/dω of exp([ω]×)·a = −[a]×, so each row of A maps to a × row
-        Jp[:, :, 0] = a[:, None, 1] * A[:, :, 2] - a[:, None, 2] * A[:, :, 1]
-        Jp[:, :, 1] = a[:, None, 2] * A[:, :, 0] - a[:, None, 0] * A[:, :, 2]
-        Jp[:, :, 2] = a[:, None, 0] * A[:, :, 1] - a[:, None, 1] * A[:, :, 0]
-        Jp[:, :, 3:] = A
-        Jx = A[self.free] @ Ri[self.free]
-        return r, Jp, Jx
+        r, Jp, Jx = project_observations(np.ascontiguousarray(R, float), np.ascontiguousarray(t, float),
+                                         self.Xo, self.img, self.uv, self.cam, self.free_pos,
+                                         len(self.fp), jacobian)
+        return (r, Jp, Jx) if jacobian else (r, None, None)
 
     def normal_equations(self, r, Jp, Jx, w, Wm=None):
         """Blocks of JᵀWJ and the gradient Jᵀ(w ⊙ r): U (n,6,6), W per free observation (6,3),
         V (m,3,3), gp, gx. ``w`` (N, 2): gradient weights; ``Wm`` (N, 2, 2): the loss's Hessian
         in image coordinates (None: diag(w), plain reweighting)."""
-        n, m, f = self.n_img, self.n_free, self.free
-        HJp = Jp * w[:, :, None] if Wm is None else Wm @ Jp
-        g = (w * r).reshape(-1)
-        Jflat, HJflat = Jp.reshape(-1, 6), HJp.reshape(-1, 6)
-        U, gp = np.zeros((n, 6, 6)), np.zeros((n, 6))
-        ends = np.append(self.img_starts[1:], len(r))
-        for i, (a, b) in enumerate(zip(2 * self.img_starts, 2 * ends)):
-            U[i] = HJflat[a:b].T @ Jflat[a:b]
-            gp[i] = Jflat[a:b].T @ g[a:b]
-        HJx = Jx * w[f, :, None] if Wm is None else Wm[f] @ Jx
-        JxT = Jx.transpose(0, 2, 1)
-        Wb = Jp[f].transpose(0, 2, 1) @ HJx
-        V = sum_by(JxT @ HJx, self.pt_order, self.pt_starts, m)
-        gx = sum_by((JxT @ (w * r)[f][:, :, None])[:, :, 0], self.pt_order, self.pt_starts, m)
-        return U, Wb, V, gp, gx
+        use_wm = Wm is not None
+        return normal_blocks(r, Jp, Jx, np.ascontiguousarray(w, float),
+                             Wm if use_wm else np.zeros((1, 2, 2)), use_wm, self.img,
+                             self.free_obs, self.fp, self.n_img, self.n_free)
 
     def dense(self, blocks: np.ndarray) -> np.ndarray:
         """Per-observation (6, 3) blocks → the (6n, 3m) matrix they are blocks of."""
@@ -152,13 +142,10 @@ class BundleProblem:
         return D.reshape(6 * self.n_img, 3 * self.n_free)
 
     def schur(self, U, Wb, Vinv):
-        """S = U − W V⁻¹ Wᵀ (6n × 6n): V⁻¹ = M Mᵀ per point, so S = U − G Gᵀ with G = W M."""
-        n = self.n_img
-        M = np.linalg.cholesky(Vinv)
-        G = self.dense(Wb @ M[self.fp])
-        S = -(G @ G.T)
-        S.reshape(n, 6, n, 6)[np.arange(n), :, np.arange(n), :] += U
-        return S
+        """S = U − W V⁻¹ Wᵀ (6n × 6n), over the pairs of each tie point's observations
+        (``bundle_kernels.reduced_camera_system``)."""
+        return reduced_camera_system(U, Wb, np.ascontiguousarray(Vinv), self.fi, self.fp,
+                                     self.pt_order, self.pt_starts)
 
 
 def solve(prob: BundleProblem, R, t, X, loss, f_scale, q=None, max_iter=40, tol_mm=1e-4,
