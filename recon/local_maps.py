@@ -52,6 +52,8 @@ def homographies(src, dst, w=None):
 def apply_homographies(Hm, x):
     """Homographies (K, 3, 3) applied to points (K, ..., 2)."""
     shp = x.shape
+    if x.size == 0:
+        return np.array(x, float)
     xx = x.reshape(len(x), -1, 2)
     p = np.einsum("kij,knj->kni", Hm[:, :, :2], xx) + Hm[:, None, :, 2]
     return (p[..., :2] / p[..., 2:3]).reshape(shp)
