@@ -37,7 +37,18 @@ XC_NARROW_PX = 4.0           # X-corners with less white margin (px) get 1-px wi
                              # trusted where seen nearly square-on
 FOLD_F = 10.0                # F statistic above which an X-corner's edge is fitted as folded
 STEP_SIGMAS, STEP_MIN_PX = 5.0, 0.05   # a half-edge missing its X-corner by more is a step
-REACH = 0.65                 # X-corner edges are sampled out to this fraction of a square
+# X-corner edges are sampled out to REACH of a square. A corner found more than RECENTRE_PX from
+# its prediction is measured again with its windows centred on it (a prediction 2 px off, as a
+# single marker's homography gives at full resolution, misplaces the windows' exclusion round
+# the crossing: 0.1–0.2 px errors), and one that fails that second pass goes to the retry.
+# Against the Fermat projection of the truth (X-corner RMS per sighting over the corners both
+# versions keep; 6–15 images a set), from REACH 0.65 and one pass: full resolution (JPEG) 0.039
+# → 0.017 px, half 0.029 → 0.018, quarter 0.017 → 0.016 and 0.033 → 0.025 (the unseen sheet).
+# REACH 0.4 alone made full resolution worse (0.064 px); the second pass alone helped only full
+# and half resolution (0.036, 0.029); keeping the first pass where the second failed: 0.027 at
+# full resolution.
+REACH = 0.4
+RECENTRE_PX = 0.3
 SHORT_REACH, SHORTER_REACH = 0.3, 0.2   # the retry's two reaches (fractions of a square)
 REACH_AGREE_PX = 0.03        # the retry's two crossings must agree within this (px)
 NEIGHBOURS_MIN = 5           # measured neighbours (of 8) for a prediction from X-corners
@@ -182,6 +193,17 @@ def refine_charuco_corners(img: np.ndarray, board: BoardGeometry, markers: dict[
         return np.zeros(0, int), np.zeros((0, 2)), CornerStats(0, 0, 0)
     r1 = _refine(img, board, cand, Hm, REACH, agree)
     keep = r1.fine
+    redo = keep & (np.linalg.norm(r1.p - Hm.apply(board.corners_mm[cand]), axis=1) > RECENTRE_PX)
+    if redo.any():
+        rows = np.nonzero(redo)[0]
+        Hr = Hm.take(redo)
+        Hr = Hr.shifted(r1.p[rows] - Hr.apply(board.corners_mm[cand[rows]]))
+        r2 = _refine(img, board, cand[rows], Hr, REACH, agree[rows], r1.rms_median)
+        # kept where the second pass passes too and stays near the first crossing; the others
+        # go to the retry (its short reaches recover nearly all of them)
+        again = r2.fine & (np.linalg.norm(r2.p - r1.p[rows], axis=1) < 0.5)
+        r1.p[rows[again]] = r2.p[again]
+        r1.fine[rows[~again]] = False
     slot = np.full(len(board.corners_mm), -1)
     slot[cand] = np.arange(len(cand))
     ids, pts = list(cand[keep]), list(r1.p[keep])
