@@ -67,6 +67,19 @@ def project_observations(R, t, Xo, img, uv, cam, free_pos, n_free_obs, jacobian)
 
 
 @njit(cache=True, error_model="numpy")
+def _weigh(J, row, o, w, Wm, use_wm, out):
+    """out (2, C) = the weight of observation o applied to J[row] (2, C): Wm[o] @ J[row] with
+    ``use_wm``, else diag(w[o]) @ J[row]."""
+    for c in range(J.shape[2]):
+        if use_wm:
+            out[0, c] = Wm[o, 0, 0] * J[row, 0, c] + Wm[o, 0, 1] * J[row, 1, c]
+            out[1, c] = Wm[o, 1, 0] * J[row, 0, c] + Wm[o, 1, 1] * J[row, 1, c]
+        else:
+            out[0, c] = J[row, 0, c] * w[o, 0]
+            out[1, c] = J[row, 1, c] * w[o, 1]
+
+
+@njit(cache=True, error_model="numpy")
 def normal_blocks(r, Jp, Jx, w, Wm, use_wm, img, free_obs, fp, n_img, n_free):
     """Blocks of JᵀWJ and Jᵀ(w ⊙ r): U (n, 6, 6), W per free observation (6, 3), V (m, 3, 3),
     gp (n, 6), gx (m, 3). ``w`` (N, 2) the gradient weights; with ``use_wm`` the 2 × 2 weight
@@ -78,13 +91,7 @@ def normal_blocks(r, Jp, Jx, w, Wm, use_wm, img, free_obs, fp, n_img, n_free):
     HJ = np.empty((2, 6))
     for o in range(N):
         i = img[o]
-        for c in range(6):
-            if use_wm:
-                HJ[0, c] = Wm[o, 0, 0] * Jp[o, 0, c] + Wm[o, 0, 1] * Jp[o, 1, c]
-                HJ[1, c] = Wm[o, 1, 0] * Jp[o, 0, c] + Wm[o, 1, 1] * Jp[o, 1, c]
-            else:
-                HJ[0, c] = Jp[o, 0, c] * w[o, 0]
-                HJ[1, c] = Jp[o, 1, c] * w[o, 1]
+        _weigh(Jp, o, o, w, Wm, use_wm, HJ)
         g0, g1 = w[o, 0] * r[o, 0], w[o, 1] * r[o, 1]
         for a in range(6):
             for b in range(6):
@@ -98,13 +105,7 @@ def normal_blocks(r, Jp, Jx, w, Wm, use_wm, img, free_obs, fp, n_img, n_free):
     for f in range(Nf):
         o = free_obs[f]
         p = fp[f]
-        for c in range(3):
-            if use_wm:
-                HX[0, c] = Wm[o, 0, 0] * Jx[f, 0, c] + Wm[o, 0, 1] * Jx[f, 1, c]
-                HX[1, c] = Wm[o, 1, 0] * Jx[f, 0, c] + Wm[o, 1, 1] * Jx[f, 1, c]
-            else:
-                HX[0, c] = Jx[f, 0, c] * w[o, 0]
-                HX[1, c] = Jx[f, 1, c] * w[o, 1]
+        _weigh(Jx, f, o, w, Wm, use_wm, HX)
         g0, g1 = w[o, 0] * r[o, 0], w[o, 1] * r[o, 1]
         for a in range(6):
             for b in range(3):
