@@ -51,6 +51,23 @@ def _config(value, default: Path, cls):
     return value
 
 
+def rig_file_errors(truth: dict, rig) -> dict[str, float]:
+    """The rig file's wall (mm) and indices less the world's (``truth.json``): the reconstruction
+    used the rig file's, so each point is off by Σ_p dX/dp · (p_rig − p_true) from them, an
+    error common to all points and stated apart (``Reconstruction.sigma_rig``)."""
+    tc = truth["cell"]
+    return {"wall_mm": rig.cell.wall_mm - (np.sqrt(tc["outer"]["C"]) - np.sqrt(tc["inner"]["C"])),
+            **{n: getattr(rig.cell, n) - tc[n] for n in ("n_air", "n_acrylic", "n_water")}}
+
+
+def rig_part(rec, key: str, rig_error: dict[str, float]) -> np.ndarray:
+    """The part (3,) mm of point ``key``'s error that the rig file's errors make, through the
+    reconstruction's own dX/dp (checked against whole reconstructions with the rig file changed:
+    test_end_to_end_recon; against re-rendered walls and water: scenarios steel_*, water_index_*)."""
+    return sum((rig_error[n] * d[key] for n, d in rec.point_per_rig_unit.items() if key in d),
+               np.zeros(3))
+
+
 def evaluate(set_dir: Path, options=None, layout=None, rig=None, camera=None) -> dict:
     """Reconstruct one rendered set and judge it against its truth.json.
 
@@ -81,14 +98,7 @@ def evaluate(set_dir: Path, options=None, layout=None, rig=None, camera=None) ->
     errs: dict[str, list] = {}
     z: dict[str, list] = {}
     z_raw: dict[str, list] = {}
-    # the rig file's errors against the world (wall, indices): their part of each point's error
-    # is common to all points and stated apart (rec.sigma_rig); the σ check takes it out, using
-    # the reconstruction's own sensitivities (checked against re-rendered walls and water:
-    # scenarios steel_*, water_index_charuco)
-    tc = truth["cell"]
-    # (the points were reconstructed at the rig file's p: X(p_rig) − X(p_true) ≈ dX/dp (p_rig − p_true))
-    rig_error = {"wall_mm": rig.cell.wall_mm - (np.sqrt(tc["outer"]["C"]) - np.sqrt(tc["inner"]["C"])),
-                 **{n: getattr(rig.cell, n) - tc[n] for n in ("n_air", "n_acrylic", "n_water")}}
+    rig_error = rig_file_errors(truth, rig)
     for k, p in rec.points.items():
         base = k.rsplit(":", 1)[0] if k.count(":") == 2 else k
         t = truth["targets"].get(base)
@@ -99,7 +109,7 @@ def evaluate(set_dir: Path, options=None, layout=None, rig=None, camera=None) ->
         errs.setdefault(t["group"], []).append(float(np.linalg.norm(e)))
         s = rec.sigma.get(k)
         if s is not None and np.isfinite(s).all() and (s > 0).all():
-            e_rig = sum(rig_error[n] * d[k] for n, d in rec.point_per_rig_unit.items() if k in d)
+            e_rig = rig_part(rec, k, rig_error)
             z.setdefault(t["group"], []).extend(((e - e_rig) / s).tolist())
             z_raw.setdefault(t["group"], []).extend((e / s).tolist())
     dropped = {i: r.error for i, r in enumerate(reads) if r.detections is None}

@@ -16,7 +16,9 @@ detection pool, the shipped configs, the simulated camera's own model). Printed 
   reported σ, per axis and in 3D, as median and RMS over the membrane and over the rigid
   pedestal/cap targets, beside what a correct σ would give with this K;
 - each point's error against the truth split into its random part (scatter over repeats) and
-  its fixed part (mean error over repeats, which still holds scatter/√K of noise).
+  its fixed part (mean error over repeats, which still holds scatter/√K of noise), both less the
+  part the rig file's own errors make (its wall and indices against the world's, through the
+  reconstruction's dX/dp: common to every point and stated apart as ``sigma_rig``).
 Results (and every point's numbers) go to out/bench/repeat/results.json, keyed by scale.
 Truth is read by this script only.
 """
@@ -43,10 +45,13 @@ from scipy.stats import chi2  # noqa: E402
 GROUPS = {"membrane": ("membrane",), "rings": ("pedestal", "cap")}
 
 
+REPEAT_FORMAT = "2"   # what a cached repeat holds: 2 = point errors less the rig file's part
+
+
 def product_stamp(style: str) -> str:
     """Hash of what decides a reconstruction here: recon/*.py and the two shipped configs. A cached
     repeat with another stamp is redone, so that K repeats never mix versions of the product."""
-    h = hashlib.sha1()
+    h = hashlib.sha1(REPEAT_FORMAT.encode())
     for f in sorted((ROOT / "recon").glob("*.py")) + [ROOT / "config" / f"targets.{style}.toml",
                                                       ROOT / "config" / "rig.geometry.sim.toml"]:
         h.update(f.name.encode() + f.read_bytes())
@@ -133,6 +138,8 @@ def reconstruct_repeat(world, views, repeat: int, work: Path, truth: dict) -> di
         shutil.rmtree(work, ignore_errors=True)
     good = [r for r in reads if r.detections is not None]
     rec = reconstruct([r.detections for r in good], camera, layout, rig, ReconOptions())
+    from tests.benchmarks.bench_recon import rig_file_errors, rig_part
+    rig_error = rig_file_errors(truth, rig)
     points = {}
     for k, p in rec.points.items():
         if k.count(":") != 2 and not k.startswith("corner:"):
@@ -142,7 +149,10 @@ def reconstruct_repeat(world, views, repeat: int, work: Path, truth: dict) -> di
         if t is None:
             continue
         q = np.array(t["corners"][int(k[-1])] if k.count(":") == 2 else t["point"])
-        points[k] = {"group": t["group"], "error_mm": (p - q).tolist(),
+        # the error less the rig file's part (common to all points, stated apart as sigma_rig),
+        # as bench_recon judges it
+        e = p - q - rig_part(rec, k, rig_error)
+        points[k] = {"group": t["group"], "error_mm": e.tolist(), "error_raw_mm": (p - q).tolist(),
                      "sigma_mm": np.asarray(rec.sigma[k], float).tolist()}
     return {"repeat": repeat, "images_used": len(good) - len(rec.bundle.dropped),
             "volume_mm3": rec.surface.soil_volume_mm3, "volume_sigma_mm3": rec.volume_sigma_mm3,
