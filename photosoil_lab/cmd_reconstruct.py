@@ -55,6 +55,13 @@ def result_json(rec, reads, camera, elapsed: dict) -> dict:
                               "*_sigma of wall_mm and the indices, common to every point and every "
                               "set of one test (per_rig_unit: mm per mm of wall, per unit of "
                               "index), so that sigma and sigma_rig combine only for a single point",
+        "points_in_shear_band": {k: {"xyz": p, "sigma": rec.band_sigma.get(k),
+                                     "n_rays": rec.n_rays.get(k)}
+                                 for k, p in rec.band_points.items()},
+        "points_in_shear_band_scope": "board corners within the shear band's half width: left "
+                                      "out of points and the volume (crossings of edges the band "
+                                      "kinks: off by several µm the same way in every view; also "
+                                      "listed in unresolved), kept for strain maps across the band",
         "unresolved": rec.unresolved,
         "volume": {"soil_mm3": s.soil_volume_mm3, "sigma_mm3": rec.volume_sigma_mm3,
                    "sigma_points_mm3": rec.volume_sigma_points_mm3,

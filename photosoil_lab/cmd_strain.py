@@ -25,9 +25,14 @@ def add_parser(sub) -> None:
 
 
 def _points(path: Path) -> dict[str, np.ndarray]:
+    """The result's membrane points, with the board corners inside a shear band (left out of the
+    volume, good enough to map the strains across the band)."""
     try:
         data = json.loads(path.read_text())
-        return {k: np.array(v["xyz"], float) for k, v in data["points"].items()}
+        pts = {k: np.array(v["xyz"], float) for k, v in data["points"].items()}
+        pts.update({k: np.array(v["xyz"], float)
+                    for k, v in data.get("points_in_shear_band", {}).items()})
+        return pts
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise ValueError(f"{path}: not a reconstruction result ({exc})") from exc
 

@@ -69,6 +69,11 @@ class Reconstruction:
     # µm radially); sigma_rig: those shifts at the rig file's stated *_sigma, combined
     point_per_rig_unit: dict[str, dict[str, np.ndarray]]
     sigma_rig: dict[str, np.ndarray]
+    # board corners within the shear band's half width (fit_surface's ``in_band``): left out of
+    # ``points`` and the volume (their X-corners are crossings of edges the band kinks, off by
+    # 2–30 µm the same way in every view), kept for strain maps across the band
+    band_points: dict[str, np.ndarray]
+    band_sigma: dict[str, np.ndarray]
     n_rays: dict[str, int]
     point_rms_px: dict[str, float]
     unresolved: dict[str, str]               # key → reason
@@ -309,11 +314,15 @@ def reconstruct(detections: list[ImageDetections], camera: CameraModel, layout: 
                               shear_band="auto" if options.find_shear_band else None)
     timings["surface"] = time.perf_counter() - t
     warnings += list(surf.warnings)
+    band_points: dict[str, np.ndarray] = {}
+    band_sigma: dict[str, np.ndarray] = {}
     for k in surf.in_band:
         if k in points:
-            del points[k]
+            # kept apart: 2–30 µm off where the rest are ~2 µm (not for positions or the
+            # volume), near enough for strain maps across the band (a slip of ~1 mm)
+            band_points[k] = points.pop(k)
+            band_sigma[k] = sig.pop(k, np.full(3, np.nan))
             corner_points.pop(k, None)
-            sig.pop(k, None)
             unresolved[k] = "inside the shear band (sheared sheet: not a material point's image)"
     # the pedestal and cap are rigid parts of known size: a refractive index or wall thickness
     # that is wrong scales the water side of the reconstruction and shows here first
@@ -364,7 +373,7 @@ def reconstruct(detections: list[ImageDetections], camera: CameraModel, layout: 
     return Reconstruction(
         bundle=bundle, cell=cell, cell_report=cell_report, points=points,
         sigma=sig, point_per_rig_unit={n: {k: d[k] for k in points} for n, d in per_rig_point.items()},
-        sigma_rig=sigma_rig,
+        sigma_rig=sigma_rig, band_points=band_points, band_sigma=band_sigma,
         n_rays={k: int(n_rays[key_index[k]]) for k in keys},
         point_rms_px={k: float(rms[key_index[k]]) for k in points if k in key_index},
         unresolved=unresolved, surface_model=model, surface=surf, volume_sigma_mm3=vol_sigma,

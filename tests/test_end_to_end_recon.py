@@ -297,16 +297,23 @@ def strain_pair(request, tmp_path_factory):
     data = json.loads((out / "strain.json").read_text())
     field = {k: np.array(data[k], dtype=float) for k in ("theta_deg", "z_mm", *COMPONENTS)}
     results = {n: res for n, (_, _, res) in sets.items()}
-    true_pts = {n: _true_points(sets[n][1], results[n]["points"]) for n in sets}
+    # the strain map takes the corners inside a shear band too (photosoil strain)
+    true_pts = {n: _true_points(sets[n][1], {**results[n]["points"],
+                                             **results[n].get("points_in_shear_band", {})})
+                for n in sets}
     true_field = local_strains(true_pts["ref"], true_pts["cur"], layout)
-    sigma = {n: {k: np.array(p["sigma"], float) for k, p in results[n]["points"].items()} for n in sets}
+    sigma = {n: {k: np.array(p["sigma"], float) for k, p in
+                 {**results[n]["points"], **results[n].get("points_in_shear_band", {})}.items()}
+             for n in sets}
     rng = np.random.default_rng(0)
     predicted = {c: [] for c in COMPONENTS}
     for _ in range(NOISE_DRAWS):
         noisy = local_strains(*(_drawn(true_pts[n], sigma[n], rng) for n in ("ref", "cur")), layout)
         for c in COMPONENTS:
             predicted[c].append(np.sqrt(np.nanmean((getattr(noisy, c) - getattr(true_field, c)) ** 2)))
-    return dict(style=style, layout=layout, truths={n: sets[n][1] for n in sets},
+    band = {n: set(results[n].get("points_in_shear_band", {})) for n in sets}
+    assert not any(band[n] & set(results[n]["points"]) for n in sets)   # kept apart, not both
+    return dict(style=style, layout=layout, truths={n: sets[n][1] for n in sets}, band=band,
                 spec=world.specimen_geometry(), field=field, true_field=true_field,
                 predicted_rms={c: float(np.mean(v)) for c, v in predicted.items()})
 
@@ -363,6 +370,10 @@ def test_the_shear_band_shows_in_reconstructed_strains(strain_pair):
         g = layout.membrane_aruco
         pitch = max(2 * np.pi * r0 / g.columns, float(np.diff(g.ring_heights_mm()).max()))
     near, far = np.abs(d) < 4.0, np.abs(d) > 2.5 * pitch
+    # a sheet's corners inside the band are left out of the points and the volume but mapped
+    # (measured: 8 on the sheared ChArUco set; ArUco: none, the detector drops bent markers)
+    if layout.membrane_style == "charuco":
+        assert len(p["band"]["cur"]) >= 3
     # the band is mapped, not left blank (the targets it cuts through are the ones lost)
     assert np.isfinite(f["shear"][near]).all() and np.isfinite(f["vertical"][near]).all()
     s_photos, s_true = np.abs(f["shear"]), np.abs(t.shear)
@@ -384,7 +395,7 @@ def test_the_shear_band_shows_in_reconstructed_strains(strain_pair):
     # … while far from it the map is flat but for the noise: its largest value over 950–1500
     # cells measured 0.9 σ (ChArUco) and 2.6 σ (ArUco) above the truth's
     assert np.nanmax(s_photos[far]) < np.nanmax(s_true[far]) + 4 * sigma
-    # so the band is ≫ the rest of the membrane: measured 17 (ChArUco) and 3.5 (ArUco, noise-
+    # so the band is ≫ the rest of the membrane: measured 21 (ChArUco) and 3.5 (ArUco, noise-
     # limited; true points 38 and 55); the shortening in the band 100 and 12. The ArUco markers
     # the band bends are dropped by the detector (their corners were 0.15–0.6 px off in every
     # view: recon.markers), so its peak is measured at the markers beside it (0.020 against the
