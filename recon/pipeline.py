@@ -269,7 +269,7 @@ def reconstruct(detections: list[ImageDetections], camera: CameraModel, layout: 
                                  ns, ref.report["sigma_px_used"],
                                  base=None if options.refine_cell else ref.linearisation)
         wall = sens.wall
-        # a point whose own sightings disagree more than the pooled σ0 says gets its own factor
+        # a point whose own sightings disagree more than its kind's σ0 says gets its own factor
         # (never below 1): few-ray points near a shear band were 7× their pooled σ
         sigma = sigma * point_sigma_factor(rms, ref.n_obs, ref.sigma0_px)[:, None]
         timings["refine"] = time.perf_counter() - t
