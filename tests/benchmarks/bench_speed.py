@@ -4,9 +4,10 @@
 
 SET_DIR: a rendered photo set (default: the speed case, 48 full-resolution 4928×3264 JPEGs of
 the sheared sand with a ChArUco sheet, out/bench/charuco_1.0_jpeg, rendered by bench_recon.py
---scale 1 --jpeg if missing). Each run, alternating so load drifts hit both alike, on one
-pool of 2 worker processes started (and warmed by a detection of two images) beforehand, as
-the service keeps one for a whole test:
+--scale 1 --jpeg if missing). Each run measures the product between two floors (its
+ratio is to their mean, so that a drift of the host's speed hits both alike), on one pool of 2
+worker processes started (and warmed by a detection of two images) beforehand, as the service
+keeps one for a whole test:
 - floor: decode every image and detect its ArUco markers (OpenCV's detectMarkers, as the
   product calls it) — what no reconstruction can avoid;
 - product: ``recon.io.detect_photo_set`` (decode, detect, sub-pixel markers and X-corners)
@@ -84,13 +85,18 @@ def main() -> int:
     floors, totals, afters = [], [], []
     with detection_pool(2) as pool:
         detect_photo_set(paths[:2], layout, pool=pool)          # start and warm the workers
+        before, n = floor_s(paths, layout, pool)
         for run in range(args.runs):
-            f, n = floor_s(paths, layout, pool)
             total, after, v = product_s(paths, layout, rig, camera, pool)
+            behind, n = floor_s(paths, layout, pool)
+            # the floors just before and just after: this host's speed drifts (up to 1.6× within
+            # a minute); their mean is the floor at the product's time to first order
+            f = 0.5 * (before + behind)
             floors.append(f), totals.append(total), afters.append(after)
-            print(f"run {run + 1}: floor {f:.2f} s ({n} markers), product {total:.2f} s "
-                  f"(after detection {after:.2f} s), ratio {total / f:.2f}; volume error "
-                  f"{100 * (v / truth['soil_volume_mm3'] - 1):+.4f} %", flush=True)
+            print(f"run {run + 1}: floor {before:.2f} s before, {behind:.2f} s after ({n} markers), "
+                  f"product {total:.2f} s (after detection {after:.2f} s), ratio {total / f:.2f}; "
+                  f"volume error {100 * (v / truth['soil_volume_mm3'] - 1):+.4f} %", flush=True)
+            before = behind
     mf, mt, ma = (statistics.median(x) for x in (floors, totals, afters))
     mr = statistics.median(t / f for t, f in zip(totals, floors))
     print(f"median of {args.runs}: floor {mf:.2f} s, product {mt:.2f} s, after detection {ma:.2f} s, "
