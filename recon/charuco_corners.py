@@ -191,19 +191,8 @@ def refine_charuco_corners(img: np.ndarray, board: BoardGeometry, markers: dict[
     cand, Hm, pair, agree = _marker_predictions(board, markers)
     if len(cand) == 0:
         return np.zeros(0, int), np.zeros((0, 2)), CornerStats(0, 0, 0)
-    r1 = _refine(img, board, cand, Hm, REACH, agree)
+    r1 = _recentred(img, board, cand, Hm, agree, _refine(img, board, cand, Hm, REACH, agree))
     keep = r1.fine
-    redo = keep & (np.linalg.norm(r1.p - Hm.apply(board.corners_mm[cand]), axis=1) > RECENTRE_PX)
-    if redo.any():
-        rows = np.nonzero(redo)[0]
-        Hr = Hm.take(redo)
-        Hr = Hr.shifted(r1.p[rows] - Hr.apply(board.corners_mm[cand[rows]]))
-        r2 = _refine(img, board, cand[rows], Hr, REACH, agree[rows], r1.rms_median)
-        # kept where the second pass passes too and stays near the first crossing; the others
-        # go to the retry (its short reaches recover nearly all of them)
-        again = r2.fine & (np.linalg.norm(r2.p - r1.p[rows], axis=1) < 0.5)
-        r1.p[rows[again]] = r2.p[again]
-        r1.fine[rows[~again]] = False
     slot = np.full(len(board.corners_mm), -1)
     slot[cand] = np.arange(len(cand))
     ids, pts = list(cand[keep]), list(r1.p[keep])
@@ -239,6 +228,31 @@ def refine_charuco_corners(img: np.ndarray, board: BoardGeometry, markers: dict[
                         int((keep & ~pair).sum()), int(len(ids) - keep.sum()))
     order = np.argsort(ids, kind="stable")
     return ids[order], pts[order], stats
+
+
+def _recentred(img, board, cand, Hm, agree, r1):
+    """``r1`` with the corners found more than RECENTRE_PX from their prediction measured again,
+    their windows centred on the crossing found: kept where the second pass passes too and stays
+    within 0.5 px of the first, else not kept (the retry's short reaches recover nearly all)
+    and counted as the second pass failed (or stepped)."""
+    off = np.linalg.norm(r1.p - Hm.apply(board.corners_mm[cand]), axis=1)
+    rows = np.nonzero(r1.fine & (off > RECENTRE_PX))[0]
+    if len(rows) == 0:
+        return r1
+    sel = np.zeros(len(cand), bool)
+    sel[rows] = True
+    Hr = Hm.take(sel)
+    Hr = Hr.shifted(r1.p[rows] - Hr.apply(board.corners_mm[cand[rows]]))
+    r2 = _refine(img, board, cand[rows], Hr, REACH, agree[rows], r1.rms_median)
+    again = r2.fine & (np.linalg.norm(r2.p - r1.p[rows], axis=1) < 0.5)
+    p, fine_fit, stepped, fine, folded = (x.copy() for x in (r1.p, r1.fine_fit, r1.stepped,
+                                                             r1.fine, r1.folded))
+    p[rows[again]] = r2.p[again]
+    folded[rows] = r2.folded
+    fine[rows[~again]] = False
+    stepped[rows] = r2.stepped
+    fine_fit[rows[~again]] = r2.stepped[~again]      # a step counts as a step, else as failed
+    return _Refined(p, r1.reliable, fine_fit, stepped, fine, folded, r1.near, r1.rms_median)
 
 
 def _retry(img, board, cand, Hm, rms_median):

@@ -523,3 +523,48 @@ def test_image_without_targets_gives_empty_detections():
     det = detect_image(np.full((120, 160), 128, np.uint8), TargetLayout())
     assert len(det.marker_ids) == 0 and det.marker_corners.shape == (0, 4, 2)
     assert len(det.corner_ids) == 0 and det.corner_points.shape == (0, 2)
+
+
+def test_xcorners_do_not_depend_on_a_prediction_two_pixels_off():
+    """A single marker's homography misses its corner by 1.3–2.5 px at full resolution. Fed
+    marker corners all 2 px off, one pass of the X-corner fit lands 0.03–0.1 px from the truth
+    (the windows' exclusion round the crossing is misplaced); the second pass, centred on the
+    crossing found (``RECENTRE_PX``), lands where an exact prediction does."""
+    from recon.charuco_corners import (REACH, _marker_predictions, _refine, board_geometry,
+                                       refine_charuco_corners)
+    dictionary, squares, square_mm, marker_mm, px_per_mm, tilt, rot = SYNTHETIC[0]
+    sheet = CharucoSheet(squares_x=squares[0], squares_y=squares[1], square_mm=square_mm,
+                         marker_mm=marker_mm)
+    layout = TargetLayout(dictionary=dictionary, membrane_charuco=sheet)
+    w = int(squares[0] * square_mm * px_per_mm * 1.25) + 30
+    h = int(squares[1] * square_mm * px_per_mm * 1.25) + 30
+    H = _homography(px_per_mm, (0.0, 0.0), tilt / px_per_mm * 5, rot)
+    mid = np.array([squares[0] * square_mm / 2, squares[1] * square_mm / 2])
+    shift = np.array([w / 2, h / 2]) - _apply(H, mid[None])[0]
+    H = np.array([[1, 0, shift[0]], [0, 1, shift[1]], [0, 0, 1]]) @ H
+    img = _draw_board(layout, H, (w, h), noise_dn=0.0)
+    ids, obj, corners_mm, _ = _board(layout)
+    board = board_geometry(layout)
+    exact = {int(i): _apply(H, o) for i, o in zip(ids, obj)}
+    off = {i: c + np.array([1.6, -1.2]) for i, c in exact.items()}        # 2 px off
+    got_exact = dict(zip(*refine_charuco_corners(img, board, exact)[:2]))
+    got_off = dict(zip(*refine_charuco_corners(img, board, off)[:2]))
+    cand, Hm, _, agree = _marker_predictions(board, off)
+    one = _refine(img, board, cand, Hm, REACH, agree)
+    # every corner found from the offset markers too (those one pass fails go to the retry)
+    assert sorted(got_off) == sorted(got_exact) and len(got_exact) >= 0.9 * len(corners_mm)
+    every = sorted(got_exact)
+    truth = _apply(H, corners_mm[every])
+    e_off = np.linalg.norm(np.array([got_off[c] for c in every]) - truth, axis=1)
+    e_exact = np.linalg.norm(np.array([got_exact[c] for c in every]) - truth, axis=1)
+    passed = [c for c in every if one.fine[list(cand).index(c)]]
+    assert len(passed) >= 3
+    e_one = np.linalg.norm(np.array([one.p[list(cand).index(c)] for c in passed])
+                           - _apply(H, corners_mm[passed]), axis=1)
+    print(f"\nX-corner error from predictions 2 px off: one pass (the {len(passed)} of "
+          f"{len(every)} it keeps) median {np.median(e_one):.4f} max {e_one.max():.4f} px; the "
+          f"product {np.median(e_off):.4f} / {e_off.max():.4f}; from exact predictions "
+          f"{np.median(e_exact):.4f} / {e_exact.max():.4f}")
+    assert np.median(e_one) > 3 * np.median(e_exact)        # the mechanism is there …
+    assert np.median(e_off) < 1.5 * np.median(e_exact) + 0.002   # … and the product undoes it
+    assert e_off.max() < 0.02
