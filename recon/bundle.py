@@ -18,7 +18,7 @@ import numpy as np
 
 from recon.bundle_init import initial_orientation, pnp, triangulate_rays, wall_guess
 from recon.bundle_solver import (LOSSES, BundleProblem, covariance, exp_so3, marker_weights,
-                                 project, robust_loss, segments, solve, sum_by)
+                                 robust_loss, segments, solve, sum_by)
 from recon.camera import CameraModel, Pose
 from recon.in_air import CellCrossing, InAirObservations, in_air_observations, nominal_cell_crossing
 from recon.observations import ImageDetections
@@ -31,7 +31,7 @@ __all__ = [
 ]
 
 # the unsplit module's private names, for callers that still import them
-_exp_so3, _project, _robust, _segments, _sum_by = exp_so3, project, robust_loss, segments, sum_by
+_exp_so3, _robust, _segments, _sum_by = exp_so3, robust_loss, segments, sum_by
 _Problem, _solve, _covariance, _marker_weights = BundleProblem, solve, covariance, marker_weights
 _pnp, _triangulate, _wall_guess = pnp, triangulate_rays, wall_guess
 

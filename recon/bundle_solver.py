@@ -8,9 +8,10 @@ Each marker can get its own variance per image coordinate from its residuals
 covariance is (JᵀWJ)⁻¹ σ₀² from the same Schur structure. Units: mm, px; rotations in the
 camera frame: ``R ← exp([ω]×) R``.
 
-Speed: every step is vectorised over observations; the dense parts are 6n × 6n. On a loaded
-machine multi-threaded BLAS spin-waits (5× slower here): run with OPENBLAS_NUM_THREADS=1 where
-the cores are already busy (e.g. beside a detection pool).
+Speed: the per-observation loops (projection with Jacobians, the normal equations' blocks, the
+reduced camera system) are compiled (``recon.bundle_kernels``); the dense parts are 6n × 6n. On
+a loaded machine multi-threaded BLAS spin-waits (5× slower here): run with
+OPENBLAS_NUM_THREADS=1 where the cores are already busy (e.g. beside a detection pool).
 """
 from __future__ import annotations
 
@@ -18,7 +19,6 @@ import numpy as np
 from scipy.linalg import cho_solve, cholesky, solve_triangular
 
 from recon.bundle_kernels import normal_blocks, project_observations, reduced_camera_system
-from recon.camera import CameraModel
 
 LOSSES = ("linear", "soft_l1", "huber", "cauchy")
 
@@ -34,30 +34,6 @@ def exp_so3(w: np.ndarray) -> np.ndarray:
     K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = k[:, 2], -k[:, 1], k[:, 0]
     s, c = np.sin(th)[:, None, None], (1 - np.cos(th))[:, None, None]
     return np.eye(3) + s * K + c * (K @ K)
-
-
-def project(camera: CameraModel, xc: np.ndarray, jacobian: bool):
-    """Camera-frame points (N, 3) → pixels (N, 2) and d(pixel)/d(xc) (N, 2, 3)."""
-    x, y, z = xc[:, 0], xc[:, 1], xc[:, 2]
-    iz = 1.0 / z
-    xn, yn = x * iz, y * iz
-    xd, yd = camera.distort_normalized(xn, yn)
-    uv = np.stack([camera.fx * xd + camera.cx, camera.fy * yd + camera.cy], axis=1)
-    if not jacobian:
-        return uv, None
-    k1, k2, k3, p1, p2 = camera.k1, camera.k2, camera.k3, camera.p1, camera.p2
-    r2 = xn * xn + yn * yn
-    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    dradial = k1 + r2 * (2 * k2 + 3 * k3 * r2)
-    j11 = radial + 2 * xn * xn * dradial + 2 * p1 * yn + 6 * p2 * xn
-    j12 = 2 * xn * yn * dradial + 2 * p1 * xn + 2 * p2 * yn
-    j22 = radial + 2 * yn * yn * dradial + 6 * p1 * yn + 2 * p2 * xn
-    A = np.empty((len(z), 2, 3))
-    A[:, 0, 0], A[:, 0, 1] = camera.fx * j11 * iz, camera.fx * j12 * iz
-    A[:, 0, 2] = -camera.fx * (j11 * xn + j12 * yn) * iz
-    A[:, 1, 0], A[:, 1, 1] = camera.fy * j12 * iz, camera.fy * j22 * iz
-    A[:, 1, 2] = -camera.fy * (j12 * xn + j22 * yn) * iz
-    return uv, A
 
 
 def robust_loss(loss: str, s: np.ndarray):
@@ -99,10 +75,13 @@ class BundleProblem:
         if np.any(np.diff(img) < 0):
             raise AssertionError("observations must be grouped by image")
         self.camera = camera
-        self.img, self.pt, self.uv = img, pt, uv     # pt < 0: known point −pt − 1
+        self.img = np.ascontiguousarray(img, np.int64)
+        self.pt = pt                                  # pt < 0: known point −pt − 1
+        self.uv = np.ascontiguousarray(uv, float)
         self.n_img, self.known, self.n_free = n_img, known, n_free
         self.free = pt >= 0
-        self.fi, self.fp = img[self.free], pt[self.free]
+        self.fi = self.img[self.free]
+        self.fp = np.ascontiguousarray(pt[self.free], np.int64)
         self.img_starts = np.searchsorted(img, np.arange(n_img))
         self.fimg_starts = np.searchsorted(self.fi, np.arange(n_img))
         self.pt_order, self.pt_starts = segments(self.fp, n_free)
@@ -113,9 +92,6 @@ class BundleProblem:
         self.free_pos[self.free_obs] = np.arange(len(self.free_obs))
         c = camera
         self.cam = np.array([c.fx, c.fy, c.cx, c.cy, c.k1, c.k2, c.k3, c.p1, c.p2], float)
-        self.img = np.ascontiguousarray(img, np.int64)
-        self.uv = np.ascontiguousarray(uv, float)
-        self.fi, self.fp = self.img[self.free], np.ascontiguousarray(self.fp, np.int64)
 
     def residuals(self, R, t, X, jacobian=False):
         """Residuals (N, 2) px and, with ``jacobian``, d/d(pose) (N, 2, 6) and d/d(free point)

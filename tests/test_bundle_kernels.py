@@ -7,11 +7,35 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from recon.bundle_solver import BundleProblem, exp_so3, project, sum_by
+from recon.bundle_solver import BundleProblem, exp_so3, sum_by
 from recon.camera import CameraModel
 
 
 # ---- reference: the numpy implementation before recon.bundle_kernels ------------------------
+
+def project(camera, xc, jacobian):
+    """Camera-frame points (N, 3) → pixels (N, 2) and d(pixel)/d(xc) (N, 2, 3)."""
+    x, y, z = xc[:, 0], xc[:, 1], xc[:, 2]
+    iz = 1.0 / z
+    xn, yn = x * iz, y * iz
+    xd, yd = camera.distort_normalized(xn, yn)
+    uv = np.stack([camera.fx * xd + camera.cx, camera.fy * yd + camera.cy], axis=1)
+    if not jacobian:
+        return uv, None
+    k1, k2, k3, p1, p2 = camera.k1, camera.k2, camera.k3, camera.p1, camera.p2
+    r2 = xn * xn + yn * yn
+    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    dradial = k1 + r2 * (2 * k2 + 3 * k3 * r2)
+    j11 = radial + 2 * xn * xn * dradial + 2 * p1 * yn + 6 * p2 * xn
+    j12 = 2 * xn * yn * dradial + 2 * p1 * xn + 2 * p2 * yn
+    j22 = radial + 2 * yn * yn * dradial + 6 * p1 * yn + 2 * p2 * xn
+    A = np.empty((len(z), 2, 3))
+    A[:, 0, 0], A[:, 0, 1] = camera.fx * j11 * iz, camera.fx * j12 * iz
+    A[:, 0, 2] = -camera.fx * (j11 * xn + j12 * yn) * iz
+    A[:, 1, 0], A[:, 1, 1] = camera.fy * j12 * iz, camera.fy * j22 * iz
+    A[:, 1, 2] = -camera.fy * (j12 * xn + j22 * yn) * iz
+    return uv, A
+
 
 def ref_residuals(prob, R, t, X, jacobian=False):
     prob.Xo[prob.free] = X[prob.fp]
