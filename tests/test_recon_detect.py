@@ -100,22 +100,29 @@ SYNTHETIC = [
 ]
 
 
-@pytest.mark.parametrize("noise_dn", [0.0, 1.0])
-@pytest.mark.parametrize("dictionary,squares,square_mm,marker_mm,px_per_mm,tilt,rot", SYNTHETIC)
-def test_flat_board_corners_are_unbiased(dictionary, squares, square_mm, marker_mm, px_per_mm,
-                                         tilt, rot, noise_dn):
-    """Noise-free: what is left is the estimator's bias. With sensor noise: < 0.02 px median."""
+def _synthetic_board(dictionary, squares, square_mm, marker_mm, px_per_mm, tilt, rot, noise_dn):
+    """(layout, board mm → px homography, image) of a flat ChArUco board, its middle at the
+    image's middle."""
     sheet = CharucoSheet(squares_x=squares[0], squares_y=squares[1], square_mm=square_mm,
                          marker_mm=marker_mm)
     layout = TargetLayout(dictionary=dictionary, membrane_charuco=sheet)
     w = int(squares[0] * square_mm * px_per_mm * 1.25) + 30
     h = int(squares[1] * square_mm * px_per_mm * 1.25) + 30
     H = _homography(px_per_mm, (0.0, 0.0), tilt / px_per_mm * 5, rot)
-    # the board's middle at the image's middle
     mid = np.array([squares[0] * square_mm / 2, squares[1] * square_mm / 2])
     shift = np.array([w / 2, h / 2]) - _apply(H, mid[None])[0]
     H = np.array([[1, 0, shift[0]], [0, 1, shift[1]], [0, 0, 1]]) @ H
-    img = _draw_board(layout, H, (w, h), noise_dn=noise_dn)
+    return layout, H, _draw_board(layout, H, (w, h), noise_dn=noise_dn)
+
+
+@pytest.mark.parametrize("noise_dn", [0.0, 1.0])
+@pytest.mark.parametrize("dictionary,squares,square_mm,marker_mm,px_per_mm,tilt,rot", SYNTHETIC)
+def test_flat_board_corners_are_unbiased(dictionary, squares, square_mm, marker_mm, px_per_mm,
+                                         tilt, rot, noise_dn):
+    """Noise-free: what is left is the estimator's bias. With sensor noise: < 0.02 px median."""
+    layout, H, img = _synthetic_board(dictionary, squares, square_mm, marker_mm, px_per_mm, tilt,
+                                      rot, noise_dn)
+    w, h = img.shape[1], img.shape[0]
     det = detect_image(img, layout, image_index=3)
 
     ids, obj, corners_mm, _ = _board(layout)
@@ -532,17 +539,7 @@ def test_xcorners_do_not_depend_on_a_prediction_two_pixels_off():
     crossing found (``RECENTRE_PX``), lands where an exact prediction does."""
     from recon.charuco_corners import (REACH, _marker_predictions, _refine, board_geometry,
                                        refine_charuco_corners)
-    dictionary, squares, square_mm, marker_mm, px_per_mm, tilt, rot = SYNTHETIC[0]
-    sheet = CharucoSheet(squares_x=squares[0], squares_y=squares[1], square_mm=square_mm,
-                         marker_mm=marker_mm)
-    layout = TargetLayout(dictionary=dictionary, membrane_charuco=sheet)
-    w = int(squares[0] * square_mm * px_per_mm * 1.25) + 30
-    h = int(squares[1] * square_mm * px_per_mm * 1.25) + 30
-    H = _homography(px_per_mm, (0.0, 0.0), tilt / px_per_mm * 5, rot)
-    mid = np.array([squares[0] * square_mm / 2, squares[1] * square_mm / 2])
-    shift = np.array([w / 2, h / 2]) - _apply(H, mid[None])[0]
-    H = np.array([[1, 0, shift[0]], [0, 1, shift[1]], [0, 0, 1]]) @ H
-    img = _draw_board(layout, H, (w, h), noise_dn=0.0)
+    layout, H, img = _synthetic_board(*SYNTHETIC[0], noise_dn=0.0)
     ids, obj, corners_mm, _ = _board(layout)
     board = board_geometry(layout)
     exact = {int(i): _apply(H, o) for i, o in zip(ids, obj)}
