@@ -54,7 +54,9 @@ def result_json(rec, reads, camera, elapsed: dict) -> dict:
                               "the adjustment; sigma_rig: the shift at the rig file's stated "
                               "*_sigma of wall_mm and the indices, common to every point and every "
                               "set of one test (per_rig_unit: mm per mm of wall, per unit of "
-                              "index), so that sigma and sigma_rig combine only for a single point",
+                              "index): for one point on its own the two combine as "
+                              "√(sigma² + sigma_rig²); across points the rig part is one shared "
+                              "error, not independent ones",
         "points_in_shear_band": {k: {"xyz": p, "sigma": rec.band_sigma.get(k),
                                      "n_rays": rec.n_rays.get(k)}
                                  for k, p in rec.band_points.items()},

@@ -187,6 +187,7 @@ def reconstruct(detections: list[ImageDetections], camera: CameraModel, layout: 
                 rig: RigGeometry, options: ReconOptions = ReconOptions(),
                 progress=None) -> Reconstruction:
     say = progress or (lambda msg: None)
+    u_rig = rig.cell.parameter_sigma()      # the rig file's stated standard uncertainties
     timings: dict[str, float] = {}
     warnings: list[str] = []
     t0 = time.perf_counter()
@@ -349,8 +350,7 @@ def reconstruct(detections: list[ImageDetections], camera: CameraModel, layout: 
         response = surf.volume_change
         for name, dX in sens.point_shift.items():          # linear: dV/dp = ∂V/∂X · dX/dp
             per_unit[name] = response({k: dX[key_index[k]] for k in corner_points})
-        u = rig.cell.parameter_sigma()
-        vol_sigma_rig = float(np.sqrt(sum((per_unit[k] * u[k]) ** 2 for k in per_unit)))
+        vol_sigma_rig = float(np.sqrt(sum((per_unit[k] * u_rig[k]) ** 2 for k in per_unit)))
         if abs(wall.wall_mm - wall.nominal_mm) > max(options.wall_tol_mm, 5 * wall.sigma_mm):
             dv = per_unit["wall_mm"] * (wall.wall_mm - wall.nominal_mm)
             warnings.append(
@@ -367,12 +367,12 @@ def reconstruct(detections: list[ImageDetections], camera: CameraModel, layout: 
     say(f"soil volume {surf.soil_volume_mm3:.1f} ± {vol_sigma:.1f} mm³ (points {vol_sigma_points:.1f}, "
         f"surface sampling {vol_sigma_model:.1f}, rig file {vol_sigma_rig:.1f}, detector bias "
         f"{vol_sigma_det:.1f})")
-    u = rig.cell.parameter_sigma()
-    sigma_rig = {k: np.sqrt(sum((d[k] * u[name]) ** 2 for name, d in per_rig_point.items()))
+    per_rig_point = {n: {k: d[k] for k in points} for n, d in per_rig_point.items()}
+    sigma_rig = {k: np.sqrt(sum((d[k] * u_rig[n]) ** 2 for n, d in per_rig_point.items()))
                  for k in points} if per_rig_point else {}
     return Reconstruction(
         bundle=bundle, cell=cell, cell_report=cell_report, points=points,
-        sigma=sig, point_per_rig_unit={n: {k: d[k] for k in points} for n, d in per_rig_point.items()},
+        sigma=sig, point_per_rig_unit=per_rig_point,
         sigma_rig=sigma_rig, band_points=band_points, band_sigma=band_sigma,
         n_rays={k: int(n_rays[key_index[k]]) for k in keys},
         point_rms_px={k: float(rms[key_index[k]]) for k in points if k in key_index},

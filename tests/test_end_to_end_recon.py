@@ -176,8 +176,8 @@ def test_the_volume_moves_with_the_rig_file_as_its_reported_sensitivity_says(bar
           f"{1000 * np.percentile(miss, 95):.3f} µm (95 %)")
     assert np.median(miss) < 0.1 * np.median(np.linalg.norm(shift, axis=1))
     u = rig.cell.parameter_sigma()
-    k0 = keys[0]
-    assert np.all(base.sigma_rig[k0] >= np.abs(base.point_per_rig_unit[key][k0]) * u[key] - 1e-15)
+    for k in keys:       # this parameter's part is in every point's sigma_rig
+        assert np.all(base.sigma_rig[k] >= np.abs(base.point_per_rig_unit[key][k]) * u[key] - 1e-15)
 
 
 @pytest.fixture(scope="module")
